@@ -155,7 +155,9 @@ class PaperRow:
     ``"ekf"`` (reported, not judged), ``"magsat"`` (acquisition ≤ 12 h, max 24–36 h ≤ 2× paper),
     ``"magsat_ekf"`` (reported).  ``paper_rac_max_km``: Table 5's max |radial|/|along|/|cross|.
     ``paper_window_h``: the paper's own window when it differs from 20–48 h.  ``sample_every``: MAGSAT
-    decimation factor; ``overrides``: ``[filter]`` keys set on top of the scenario file.
+    decimation factor; ``overrides``: ``[filter]`` keys set on top of the scenario file.  ``literal``:
+    ``[filter]`` keys that put back the paper's own tuning where the scenario file departs from it
+    (Tables 2–4: P0 and σ_w, explained in each file's header); ``hil paper`` runs those too, beside.
     """
 
     id: str
@@ -171,6 +173,7 @@ class PaperRow:
     paper_window_h: tuple[float, float] | None = None
     sample_every: int = 1
     overrides: tuple[tuple[str, Any], ...] = ()
+    literal: tuple[tuple[str, Any], ...] = ()
 
     @property
     def scenario_path(self) -> Path:
@@ -180,20 +183,27 @@ class PaperRow:
         return SCENARIO_DIR / self.scenario
 
 
+#: The paper's own P0 and σ_w for Tables 2 and 4 (§III.A, §III.C) and Table 3 (§III.B), where the scenario
+#: files use P0 = 100 km / 100 m/s and σ_w = the RMS of the unmodelled gravity (see their headers).
+LITERAL_T2_T4: tuple[tuple[str, Any], ...] = (("sigma_position_km", 30.0), ("sigma_velocity_m_s", 30.0),
+                                              ("process_noise_acc_m_s2", 1e-5))
+LITERAL_T3: tuple[tuple[str, Any], ...] = (("process_noise_acc_m_s2", 1e-5),)
+
+
 def _t2(alt: int, avg: float, mx: float) -> PaperRow:
     return PaperRow(f"table2-{alt}km", "table2", f"Case E, {alt} km, i 98.3°, 30 s", f"table2-{alt}km.toml",
-                    avg, mx)
+                    avg, mx, literal=LITERAL_T2_T4)
 
 
 def _t3(inc: int, avg: float, mx: float, window: tuple[float, float] | None = None) -> PaperRow:
     return PaperRow(f"table3-i{inc}", "table3", f"400 km, e 0, i {inc}°", f"table3-i{inc}.toml", avg, mx,
-                    paper_window_h=window)
+                    paper_window_h=window, literal=LITERAL_T3)
 
 
 def _t4(name: str, label: str, avg: float, mx: float, criterion: str = "ukf",
         ref: str | None = None) -> PaperRow:
     return PaperRow(f"table4-{name}", "table4", label, f"table4-{name}.toml", avg, mx, criterion=criterion,
-                    ref=ref, paper_window_h=(5.0, 48.0))
+                    ref=ref, paper_window_h=(5.0, 48.0), literal=LITERAL_T2_T4)
 
 
 def _t5(ft: str, dt: str, label: str, avg: float, mx: float, rac: tuple[float, float, float]) -> PaperRow:
@@ -434,8 +444,12 @@ def _windows(row: PaperRow, quick: bool, duration_h: float) -> tuple[tuple[str, 
 
 
 def plan_jobs(rows: Sequence[PaperRow], seeds: Sequence[int], regimes: Sequence[str], work_dir: str | Path, *,
-              quick: bool = False, fig_cases: bool = True, smoother: bool = True) -> list[Job]:
+              quick: bool = False, fig_cases: bool = True, smoother: bool = True,
+              literal: bool = True) -> list[Job]:
     """The jobs for ``rows`` × ``seeds`` × ``regimes`` (one job per recording and seed), longest first.
+
+    ``literal``: also run every row that has :attr:`PaperRow.literal` with the paper's own tuning (paper
+    regime, every seed; reported beside the row, not judged).
 
     Fig. 1's Cases A–D ride on the table2-400km job of the first seed (paper regime), the smoother on
     every table2-600km paper-regime job; MAGSAT rows give one job per seed (the recording for
@@ -458,6 +472,12 @@ def plan_jobs(rows: Sequence[PaperRow], seeds: Sequence[int], regimes: Sequence[
                 g["runs"].append(RunSpec(row.id, "row", regime, seed, row.filter_type, sc.to_toml(), wins))
                 if smoother and row.id == "table2-600km" and regime == "paper":
                     g["runs"].append(RunSpec(row.id, "smoother", regime, seed, row.filter_type, sc.to_toml(),
+                                             wins))
+                if literal and row.literal and regime == "paper":
+                    ls = row_scenario(row.scenario_path, seed=seed, field_model=REGIME_FIELD[regime],
+                                      filter_overrides=row.overrides + row.literal, duration_h=dur,
+                                      name_suffix=f"-literal-s{seed}")
+                    g["runs"].append(RunSpec(row.id, "literal", regime, seed, row.filter_type, ls.to_toml(),
                                              wins))
                 if fig_cases and row.id == "table2-400km" and regime == "paper" and seed == seeds[0]:
                     for case in ("A", "B", "C", "D"):
@@ -858,11 +878,17 @@ def build_results(rows: Sequence[PaperRow], job_results: Sequence[dict[str, Any]
             if row.table == "magsat":
                 agg["w20_48"] = aggregate_runs(row, rr, "w20_48")
                 rec = [r for r in rr if r["seed"] == MAGSAT_RECORDING_SEED]
-                agg["recording"] = (rec[0].get("stats") or {}) if rec else None
+                agg["recording"] = ((rec[0].get("stats") or {}).get("main") or {}) if rec else None
             agg["field_model"] = "IGRF3" if row.table == "magsat" else REGIME_FIELD[regime]
             agg["runs"] = [{k: r.get(k) for k in ("seed", "stats", "wall_s", "estimate_wall_s", "transitions",
                                                    "error", "track_file")} for r in rr]
             entry["regimes"][regime] = agg
+        lit = by.get((row.id, "literal", "paper"), [])
+        if lit:
+            la = aggregate_runs(row, lit)
+            la["overrides"] = dict(row.literal)
+            la["runs"] = [{k: r.get(k) for k in ("seed", "stats", "wall_s", "error")} for r in lit]
+            entry["literal"] = la
         judged = entry["regimes"].get("realistic" if row.table == "magsat" else "paper")
         if judged:
             paper_avg[row.id] = judged["avg_km"]["mean"]
@@ -1025,6 +1051,22 @@ def render_markdown(res: dict[str, Any]) -> str:
             L.append(f"| {r['id']} | {w[0]:g}–{w[1]:g} | {_paper(r)} | {_ms(a['avg_km'])} | "
                      f"{_ms(a['max_km'])} | "
                      f"{_ms(b.get('avg_km', {}))} | {_ms(b.get('max_km', {}))} |")
+        L.append("")
+    lit = [r for r in res["rows"] if r.get("literal") and "paper" in r["regimes"]]
+    if lit:
+        L += ["## Tables 2–4 with the paper's literal tuning (paper regime; reported, not judged)", "",
+              "The scenario files use P0 = 100 km / 100 m/s (Tables 2 and 4; the paper: 30 km / 30 m/s) and "
+              "σ_w = the per-axis RMS of the gravity Case E leaves out (the paper: 1e-5 m/s²); the reasons "
+              "are in each file's header. These runs put the paper's values back on the same recordings.", "",
+              "| row | paper avg (max) | literal: overrides | literal avg | literal max | σ_pos "
+              "| 3σ cov R/A/C | ours (scenario file) avg / max |", "|---|---|---|---|---|---|---|---|"]
+        for r in lit:
+            a = r["literal"]
+            b = r["regimes"]["paper"]
+            ov = ", ".join(f"{k} {v:g}" for k, v in a["overrides"].items())
+            L.append(f"| {r['id']} | {_paper(r)} | {ov} | {_ms(a['avg_km'])} | {_ms(a['max_km'])} | "
+                     f"{_ms(a['sigma_pos_km'])} | {_cov(a)} | {_f(b['avg_km']['mean'])} / "
+                     f"{_f(b['max_km']['mean'])} |")
         L.append("")
     mg = [r for r in res["rows"] if r["table"] == "magsat" and r["regimes"]]
     if mg:
@@ -1270,7 +1312,8 @@ def register(subparsers: Any) -> None:
     p.add_argument("--rows", nargs="+", default=None, metavar="ID",
                    help="only these row ids (e.g. table2-600km)")
     p.add_argument("--no-figures", action="store_true", help="do not draw the PNG figures")
-    p.add_argument("--no-extras", action="store_true", help="skip the smoother and Fig. 1's Cases A–D")
+    p.add_argument("--no-extras", action="store_true", help="skip the smoother, Fig. 1's Cases A–D and the "
+                   "rows with the paper's literal tuning")
     p.add_argument("--quick", action="store_true",
                    help=f"short arcs ({QUICK_DURATION_H:g} h; windows = second half) for tests and smoke "
                         "runs")
@@ -1313,7 +1356,7 @@ def run(args: argparse.Namespace) -> int:
     regimes = ("paper", "realistic") if args.regime == "both" else (args.regime,)
     work.mkdir(parents=True, exist_ok=True)
     jobs = plan_jobs(rows, args.seeds, regimes, work, quick=args.quick, fig_cases=not args.no_extras,
-                     smoother=not args.no_extras)
+                     smoother=not args.no_extras, literal=not args.no_extras)
     n_runs = sum(len(j.runs) for j in jobs)
     _note(f"hil paper: {len(rows)} rows, {len(jobs)} recordings, {n_runs} runs, {args.jobs} jobs; "
           f"work {work}")

@@ -91,16 +91,29 @@ def _common(sc: Scenario, *, dt_s: float = 30.0, noise: float = 20.0, L: int = 1
     assert math.isinf(f.gate_nis) and not f.acquisition  # the paper's filter: no gate, no acquisition mode
 
 
+def _literal(rid: str) -> Scenario:
+    """The row's scenario with the paper's own tuning put back (what ``hil paper`` runs beside)."""
+    r = _row(rid)
+    return row_scenario(r.scenario_path, filter_overrides=r.literal)
+
+
 def test_table2_scenarios_match_the_paper() -> None:
-    """§III.A: 98.3°, 30 s, 20 nT, 300 km per axis, P0 (30 km)², (30 m/s)², (0.001)²; σ_w 1e-5."""
+    """§III.A: 98.3°, 30 s, 20 nT, 300 km per axis, P0 (30 km)², (30 m/s)², (0.001)²; σ_w 1e-5.
+
+    The files depart from the paper in P0 (100 km / 100 m/s, the paper's Table 3 value) and σ_w (the RMS of
+    the unmodelled gravity, tests/test_paper_tuning.py); the row's ``literal`` overrides put the paper's back.
+    """
     for alt in (400, 600, 800, 1000, 1500):
         sc = _sc(f"table2-{alt}km")
         _common(sc)
         assert sc.orbit.perigee_altitude_km == alt and sc.orbit.inclination_deg == 98.3
         f = sc.filter
         assert f.initial_position_error_km == (300.0, 300.0, 300.0)
-        assert (f.sigma_position_km, f.sigma_velocity_m_s) == (30.0, 30.0)
-        assert f.process_noise_acc_m_s2 == 1e-5 and f.estimate_bias == "none"
+        assert (f.sigma_position_km, f.sigma_velocity_m_s) == (100.0, 100.0)
+        assert f.estimate_bias == "none"
+        lf = _literal(f"table2-{alt}km").filter
+        assert (lf.sigma_position_km, lf.sigma_velocity_m_s, lf.process_noise_acc_m_s2) == (30.0, 30.0, 1e-5)
+        assert lf.initial_position_error_km == f.initial_position_error_km
 
 
 def test_table3_scenarios_match_the_paper() -> None:
@@ -112,7 +125,9 @@ def test_table3_scenarios_match_the_paper() -> None:
         f = sc.filter
         assert f.initial_position_error_km == (300.0, 300.0, 300.0)
         assert (f.sigma_position_km, f.sigma_velocity_m_s) == (100.0, 100.0)
-        assert f.process_noise_acc_m_s2 == 1e-5
+        lf = _literal(f"table3-i{inc}").filter
+        assert (lf.sigma_position_km, lf.sigma_velocity_m_s) == (100.0, 100.0)
+        assert lf.process_noise_acc_m_s2 == 1e-5
 
 
 def test_table4_scenarios_match_the_paper() -> None:
@@ -132,7 +147,9 @@ def test_table4_scenarios_match_the_paper() -> None:
         assert sc.orbit.perigee_altitude_km == 600.0 and sc.orbit.inclination_deg == 98.3
         f = sc.filter
         assert f.initial_position_error_km == (100.0, 100.0, 100.0)
-        assert (f.sigma_position_km, f.sigma_velocity_m_s) == (30.0, 30.0)
+        assert (f.sigma_position_km, f.sigma_velocity_m_s) == (100.0, 100.0)
+        lf = _literal(rid).filter
+        assert (lf.sigma_position_km, lf.sigma_velocity_m_s, lf.process_noise_acc_m_s2) == (30.0, 30.0, 1e-5)
 
 
 def test_table5_scenarios_match_the_paper() -> None:
@@ -171,6 +188,30 @@ def test_overrides_and_shared_recordings() -> None:
             assert sc.sensor.seed == j.seed == r.seed
             assert sc.filter.field_model == paper.REGIME_FIELD[r.regime]
             assert dict(r.windows)["main"] == paper.WINDOW_H
+
+
+def test_literal_tuning_runs_ride_on_the_row_recording() -> None:
+    """Rows with ``literal`` overrides get one extra run per seed (paper regime only) on the same recording,
+    with the paper's P0 and σ_w and nothing else changed; ``literal=False`` drops them."""
+    row = _row("table2-600km")
+    jobs = paper.plan_jobs([row], [1, 2], ["paper", "realistic"], "/nonexistent", fig_cases=False,
+                           smoother=False)
+    assert len(jobs) == 2
+    for j in jobs:
+        kinds = sorted((r.kind, r.regime) for r in j.runs)
+        assert kinds == [("literal", "paper"), ("row", "paper"), ("row", "realistic")]
+        lit = next(r for r in j.runs if r.kind == "literal")
+        base = next(r for r in j.runs if r.kind == "row" and r.regime == "paper")
+        a, b = parse_scenario(lit.scenario_toml), parse_scenario(base.scenario_toml)
+        assert recording_key(a) == recording_key(b)
+        assert (a.filter.sigma_position_km, a.filter.process_noise_acc_m_s2) == (30.0, 1e-5)
+        da, db = a.to_dict()["filter"], b.to_dict()["filter"]
+        changed = {k for k in da if da[k] != db[k]}
+        assert changed == {"sigma_position_km", "sigma_velocity_m_s", "process_noise_acc_m_s2"}
+    jobs = paper.plan_jobs([row], [1], ["paper"], "/nonexistent", fig_cases=False, smoother=False,
+                           literal=False)
+    assert [r.kind for r in jobs[0].runs] == ["row"]
+    assert not _row("table5-ukf-10s").literal  # Table 5 runs the paper's own tuning
 
 
 # ------------------------------------------------------------------------------------------ verdicts
