@@ -1,6 +1,7 @@
 """``hil paper``: the paper's tables (Roh, Park & Choi 2007, Tables 2–5 and the MAGSAT case) side by side.
 
-    hil paper [table2|table3|table4|table5|magsat|all ...] [--seeds 1 2 3] [--regime paper|realistic|both]
+    hil paper [table2|table3|table4|table5|magsat|all ...] [--seeds 1 2 3]
+              [--regime paper|realistic|consider|both|all]
               [--jobs N] [--out docs/paper] [--work DIR] [--rows ID ...] [--no-figures] [--quick]
               [--figures-only]
 
@@ -9,7 +10,9 @@ What one row is
 A row of SPEC §6 (:data:`ROWS`) names a scenario file in ``scenarios/paper/`` and the paper's numbers.
 For every seed (``sensor.seed``) and every regime — *paper* (filter field IGRF9 against the truth's
 IGRF10: the field-model error the paper most likely had, i.e. almost none) and *realistic* (IGRF8, the
-preliminary IGRF 2000 an onboard filter would really have flown with; SPEC §2) — it
+preliminary IGRF 2000 an onboard filter would really have flown with; SPEC §2) and *consider* (the
+realistic filter with Schmidt consider parameters on the degree-1–2 Gauss coefficients, σ 3 nT each,
+:data:`REGIME_OVERRIDES`: what this project adds so that the covariance owns up to the field error) — it
 
 1. makes the recording with ``firmware-sim generate`` (a *subprocess*: the truth models of
    ``firmware_sim`` are never imported into ``hil``, SPEC §9 rule 2).  The recording depends on the
@@ -133,7 +136,13 @@ MAGSAT_ACQUIRE_H = 12.0
 #: Smoother target: smoothed average RSS at most this fraction of the filter's.
 SMOOTHER_TARGET = 0.5
 #: Filter field model per regime for the 2000-epoch scenarios (SPEC §2).
-REGIME_FIELD = {"paper": "IGRF9", "realistic": "IGRF8"}
+REGIME_FIELD = {"paper": "IGRF9", "realistic": "IGRF8", "consider": "IGRF8"}
+#: ``[filter]`` keys a regime sets on top of the row's (the consider regime: SPEC §2's Schmidt consider
+#: filter on the degree-1–2 Gauss coefficients, a-priori σ 3 nT, from the start).
+REGIME_OVERRIDES: dict[str, tuple[tuple[str, Any], ...]] = {
+    "consider": (("consider_field_degree", 2), ("consider_field_sigma_nT", 3.0))}
+#: ``--regime`` shorthands.
+REGIME_SETS = {"both": ("paper", "realistic"), "all": ("paper", "realistic", "consider")}
 #: Table keys the command line accepts, in report order.
 TABLES = ("table2", "table3", "table4", "table5", "magsat")
 #: Repository root (scenarios/, recordings/ are found from here).
@@ -464,8 +473,8 @@ def plan_jobs(rows: Sequence[PaperRow], seeds: Sequence[int], regimes: Sequence[
         for seed in seeds:
             for regime in regimes:
                 sc = row_scenario(row.scenario_path, seed=seed, field_model=REGIME_FIELD[regime],
-                                  filter_overrides=row.overrides, duration_h=dur,
-                                  name_suffix=f"-s{seed}-{regime}")
+                                  filter_overrides=row.overrides + REGIME_OVERRIDES.get(regime, ()),
+                                  duration_h=dur, name_suffix=f"-s{seed}-{regime}")
                 key = recording_key(sc)
                 g = groups.setdefault((key, seed), {"gen": sc, "runs": []})
                 wins = _windows(row, quick, sc.duration_h)
@@ -1002,7 +1011,9 @@ def render_markdown(res: dict[str, Any]) -> str:
         "",
     ]
     for regime, title in (("paper", "Paper regime (filter IGRF9 vs truth IGRF10)"),
-                          ("realistic", "Realistic regime (filter IGRF8 vs truth IGRF10)")):
+                          ("realistic", "Realistic regime (filter IGRF8 vs truth IGRF10)"),
+                          ("consider", "Realistic regime with consider parameters (filter IGRF8 + Schmidt "
+                                       "consider on the degree-1–2 Gauss coefficients, σ 3 nT)")):
         rows = [r for r in res["rows"] if regime in r["regimes"] and r["table"] != "magsat"]
         if not rows:
             continue
@@ -1027,16 +1038,17 @@ def render_markdown(res: dict[str, Any]) -> str:
     t5 = [r for r in res["rows"] if r["table"] == "table5"]
     if t5:
         L += ["## Table 5: max radial / along / cross, km (mean over seeds)", "",
-              "| row | paper R/A/C | ours paper regime | ours realistic |", "|---|---|---|---|"]
+              "| row | paper R/A/C | ours paper regime | ours realistic | ours consider |",
+              "|---|---|---|---|---|"]
         for r in t5:
             pr = r["paper"]["rac_max_km"]
             cells = []
-            for regime in ("paper", "realistic"):
+            for regime in ("paper", "realistic", "consider"):
                 a = r["regimes"].get(regime)
                 keys = ("radial_max_km", "along_max_km", "cross_max_km")
                 cells.append("–" if a is None else "/".join(_f(a[k]["mean"]) for k in keys))
             prs = "/".join(_f(x) for x in pr) if pr else "–"
-            L.append(f"| {r['id']} | {prs} | {cells[0]} | {cells[1]} |")
+            L.append(f"| {r['id']} | {prs} | {cells[0]} | {cells[1]} | {cells[2]} |")
         L.append("")
     pw = [r for r in res["rows"] if r["paper"]["window_h"] and "paper" in r["regimes"]
           and "paper_window" in r["regimes"]["paper"]]
@@ -1301,8 +1313,9 @@ def register(subparsers: Any) -> None:
     p.add_argument("tables", nargs="*", default=["all"], metavar="TABLE",
                    help=f"{' | '.join(TABLES)} | all (default all)")
     p.add_argument("--seeds", nargs="+", type=int, default=[1, 2, 3], help="sensor seeds (default 1 2 3)")
-    p.add_argument("--regime", choices=("paper", "realistic", "both"), default="both",
-                   help="filter field model: paper = IGRF9, realistic = IGRF8 (default both)")
+    p.add_argument("--regime", choices=("paper", "realistic", "consider", "both", "all"), default="all",
+                   help="paper = filter IGRF9, realistic = IGRF8, consider = IGRF8 with consider "
+                        "parameters; both = paper + realistic; all = the three (default all)")
     p.add_argument("--jobs", type=int, default=2, help="parallel worker processes (default 2)")
     p.add_argument("--out", type=Path, default=Path("docs/paper"),
                    help="output directory (default docs/paper)")
@@ -1353,7 +1366,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.seeds:
         raise ConfigError("--seeds: give at least one seed", key="seeds")
     rows = select_rows(args.tables, args.rows)
-    regimes = ("paper", "realistic") if args.regime == "both" else (args.regime,)
+    regimes = REGIME_SETS.get(args.regime, (args.regime,))
     work.mkdir(parents=True, exist_ok=True)
     jobs = plan_jobs(rows, args.seeds, regimes, work, quick=args.quick, fig_cases=not args.no_extras,
                      smoother=not args.no_extras, literal=not args.no_extras)

@@ -44,6 +44,11 @@ scenario's ``kappa`` and underweighting is switched off.  The transition is an
 :class:`AcquisitionTransition` kept in :attr:`Pipeline.transitions`, carried by a health record
 (``event = "acquisition_exit"``) emitted at once.
 
+Consider parameters (``[filter] consider_field_*``, :mod:`hil.estimation.state_layout`): when they are
+not on from the start, the first sample after acquisition has ended *and* ``consider_field_start_h``
+has elapsed gets them switched on before its predict: their block of P becomes σ_c² I with no
+correlation to the rest (counter ``consider_switched_on``; kept in the snapshot).
+
 Time
 ----
 A sample's time tag ``t_unix_utc_s`` (POSIX UTC, from the payload) is the mission time of every
@@ -460,6 +465,9 @@ class Pipeline:
         self._n_below = 0
         self._t_start_s = float(self.filter.t_s)
         self.transitions: list[AcquisitionTransition] = []
+        # consider parameters (filter.consider_field_*): on from the start, or switched on later
+        lay_nc = int(getattr(self.layout, "n_consider", 0))
+        self._consider_pending = bool(lay_nc) and (fs.consider_field_start_h > 0.0 or fs.acquisition)
         # time / continuity
         self._last_t_ms: int | None = None
         self._last_counter: int | None = None
@@ -648,6 +656,8 @@ class Pipeline:
                     self._emit("on_reject", rej)
         # --- filter
         f = self.filter
+        if self._consider_pending:
+            self._maybe_switch_consider_on(t_s)
         try:
             prec = f.predict(t_s)
         except EstimationError as exc:
@@ -703,6 +713,27 @@ class Pipeline:
         return StateRecord(sample.t_unix_utc_s, t_s, self._epoch_utc, sample.counter, x, P, self._labels,
                            x[r], x[v], None if self._bstar is None else float(x[self._bstar]), x[self._bias],
                            P_rr, P[v, v], sig, acq, int(f.n_updates), int(f.n_rejected))
+
+    def _maybe_switch_consider_on(self, t_s: float) -> None:
+        """Give the consider parameters their a-priori covariance (σ_c² I, uncorrelated with the rest) once
+        acquisition is over and ``consider_field_start_h`` has elapsed (SPEC §2: after the first orbits
+        converge).  Their mean is 0 and stays 0 (zero gain), so this only widens P."""
+        from hil.estimation.ukf import FilterState
+
+        fs = self.scenario.filter
+        if self.acquiring or (t_s - self._t_start_s) / 3600.0 < fs.consider_field_start_h:
+            return
+        f = self.filter
+        c = self.layout.consider
+        P = np.array(f.P, dtype=np.float64)
+        P[c, :] = 0.0
+        P[:, c] = 0.0
+        k = np.arange(c.start, c.stop)
+        P[k, k] = fs.consider_field_sigma_nT ** 2
+        st = f.state
+        f.set_state(FilterState(st.t_s, st.x, P, st.n_updates, st.n_rejected, st.n_consecutive_rejected))
+        self._consider_pending = False
+        self.counters["consider_switched_on"] += 1
 
     def _acquisition_check(self, state: StateRecord) -> AcquisitionTransition | None:
         if not self.acquiring:
@@ -783,6 +814,7 @@ class Pipeline:
             "filter": self.filter.state.to_dict(),
             "acquisition": {"active": self.acquiring, "n_below": self._n_below, "t_start_s": self._t_start_s,
                             "transitions": [t.to_dict() for t in self.transitions]},
+            "consider_pending": self._consider_pending,
             "counters": dict(self.counters),
             "rejects": dict(self.rejects),
             "gate_rejects": dict(self.gate_rejects),
@@ -818,6 +850,7 @@ class Pipeline:
             AcquisitionTransition(float(d["t_unix_utc_s"]), float(d["t_s"]), int(d["n_updates"]),
                                   float(d["sigma_pos_km"]), d["kappa_after"])
             for d in acq["transitions"]]
+        self._consider_pending = bool(snap.get("consider_pending", self._consider_pending))
         self.counters = Counter({k: int(v) for k, v in snap["counters"].items()})
         self.rejects = Counter({k: int(v) for k, v in snap["rejects"].items()})
         self.gate_rejects = Counter({k: int(v) for k, v in snap["gate_rejects"].items()})

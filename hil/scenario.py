@@ -556,6 +556,13 @@ class FilterSpec:
     ``case_a_bstar_error``           0.2            Case A: fixed B* = bstar0 · (1 + this), (−1, 10]
                                                     (the paper's "20 % wrong"; bstar0 is then the
                                                     nominal value)
+    ``consider_field_degree``        0              Schmidt consider parameters on the filter field's
+                                                    Gauss coefficients of degree 1 (3) or 1–2 (8);
+                                                    0 = off; scalar measurement only, [0, 2]
+    ``consider_field_sigma_nT``      3.0            their a-priori 1σ, nT, (0, 1e4]
+    ``consider_field_start_h``       0.0            switch them on this long after the start, h, and
+                                                    not before acquisition ends; until then their σ
+                                                    is 1e-6 nT (no effect), [0, 1e4]
     ================================ ============== ==============================================
     """
 
@@ -594,6 +601,9 @@ class FilterSpec:
     gravity_degree: int | None = None
     gravity_order: int | None = None
     case_a_bstar_error: float = 0.2
+    consider_field_degree: int = 0
+    consider_field_sigma_nT: float = 3.0
+    consider_field_start_h: float = 0.0
 
     def __post_init__(self) -> None:
         c = _Check(self, self._TABLE)
@@ -601,6 +611,9 @@ class FilterSpec:
         c.choice("dynamics", DYNAMICS_CASES)
         c.choice("field_model", FIELD_MODELS)
         bias = c.choice("estimate_bias", tuple(_N_BIAS))
+        cdeg = c.integer("consider_field_degree", lo=0, hi=2)
+        c.number("consider_field_sigma_nT", lo=0.0, hi=1e4, lo_open=True)
+        c.number("consider_field_start_h", lo=0.0, hi=1e4)
         c.vector("initial_position_error_km", 3, lo=-1e5, hi=1e5)
         c.vector("initial_velocity_error_m_s", 3, lo=-1e5, hi=1e5)
         c.number("sigma_position_km", lo=0.0, hi=1e5, lo_open=True)
@@ -650,6 +663,10 @@ class FilterSpec:
         if meas == "scalar_bias" and bias == "none":
             raise ConfigError("filter.measurement = 'scalar_bias': needs estimate_bias = 'x' or 'xyz' "
                               "(or use 'scalar')", key="filter.measurement")
+        if cdeg and self.resolved_measurement != "scalar":
+            raise ConfigError(f"filter.consider_field_degree = {cdeg}: works with the scalar |B| model only "
+                              f"(measurement is {self.resolved_measurement!r})",
+                              key="filter.consider_field_degree")
         c.number("integrator_step_s", lo=0.0, hi=600.0, lo_open=True)
         c.opt_integer("gravity_degree", lo=0, hi=GRAVITY_MODELS["JGM3"])
         c.opt_integer("gravity_order", lo=0, hi=GRAVITY_MODELS["JGM3"])
@@ -673,9 +690,14 @@ class FilterSpec:
         return _N_BIAS[self.estimate_bias]
 
     @property
+    def n_consider(self) -> int:
+        """Number of consider parameters: 0, 3 (degree 1) or 8 (degrees 1–2)."""
+        return {0: 0, 1: 3, 2: 8}[int(self.consider_field_degree)]
+
+    @property
     def state_dim(self) -> int:
-        """n = 6 (r, v) + 1 (B*, Cases D–E) + n_bias."""
-        return 6 + int(self.has_bstar) + self.n_bias
+        """n = 6 (r, v) + 1 (B*, Cases D–E) + n_bias + n_consider."""
+        return 6 + int(self.has_bstar) + self.n_bias + self.n_consider
 
     @property
     def process_noise_dim(self) -> int:

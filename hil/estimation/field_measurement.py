@@ -32,6 +32,12 @@ Attitude binding: the attitude changes per sample, the model object does not.
 ``model.for_sample(q_body_from_j2000)`` returns a shallow copy bound to that attitude (sharing the
 caches) to pass as ``filter.update(y, t, model=bound)``; the scalar model returns itself.
 
+Consider parameters (scalar model only; :mod:`hil.estimation.state_layout`): with corrections c (K,) nT to
+the filter field's degree-1(–2) Gauss coefficients in the state, the model is
+``h = |B_IGRF(M r) + Σ_k c_k B_k(M r)|`` with ``B_k`` the field of a unit coefficient
+(:func:`hil.geomag.low_degree.unit_coefficient_fields_itrf_nT`), and ``∂h/∂c_k = B̂ · B_k``.  The filter
+never updates c (zero gain); it only carries its covariance with the orbit.
+
 Measurement noise: ``R = σ² I_m`` (``sigma_nT`` per component; for the scalar models the magnitude
 of a vector with isotropic per-axis noise σ has, to first order, noise σ as well).
 """
@@ -55,6 +61,7 @@ from hil.geomag.igrf import (
     prepare_field,
     prepare_synthesis,
 )
+from hil.geomag.low_degree import unit_coefficient_fields_itrf_nT
 from hil.physics.attitude import quat_to_matrix
 from hil.physics.forces import Environment
 from hil.physics.time import Time
@@ -216,6 +223,10 @@ class FieldMeasurementModel:
         if self._uses_bias and layout.n_bias == 0:
             raise ConfigError(f"{type(self).__name__} needs bias states (estimate_bias = x or xyz)",
                               key="filter.estimate_bias")
+        if layout.n_consider and (self._uses_attitude or self.m != 1):
+            raise ConfigError("consider parameters (consider_field_degree) work with the scalar |B| model "
+                              "only", key="filter.consider_field_degree")
+        self._consider_degree = {0: 0, 3: 1, 8: 2}[layout.n_consider]
 
     # ----------------------------------------------------------------- attitude
     @staticmethod
@@ -279,7 +290,13 @@ class FieldMeasurementModel:
         M, cb = self.prepared_field(t_s)
         C = self._c_matrix(M)
         r = np.ascontiguousarray(x2[:, self.layout.r])
-        y = _predict_batch(r, M, C, self._bias3(x2), cb, self.igrf.nmax, self._vector)
+        if self._consider_degree:
+            b = _predict_batch(r, M, C, self._bias3(x2), cb, self.igrf.nmax, True)  # B_ITRF (C = I, b = 0)
+            basis = unit_coefficient_fields_itrf_nT(r @ M.T, self._consider_degree)  # (N, K, 3)
+            b = b + np.einsum("nk,nki->ni", x2[:, self.layout.consider], basis)
+            y = np.sqrt(np.einsum("ni,ni->n", b, b)).reshape(-1, 1)
+        else:
+            y = _predict_batch(r, M, C, self._bias3(x2), cb, self.igrf.nmax, self._vector)
         return y[0] if single else y
 
     def predict_with_jacobian(self, x: ArrayLike, t_s: float) -> tuple[FloatArray, FloatArray]:
@@ -300,6 +317,11 @@ class FieldMeasurementModel:
         b3 = self._bias3(xa.reshape(1, -1))[0]
         u = C @ b_itrf + b3
         dudr = C @ G @ M
+        if self._consider_degree:  # scalar model (C = I): u = B + Σ c_k B_k; ∂u/∂r gains Σ c_k ∂B_k/∂r
+            basis = unit_coefficient_fields_itrf_nT(r_itrf, self._consider_degree)  # (K, 3)
+            c = xa[lay.consider]
+            u = u + c @ basis
+            dudr = dudr + _consider_gradient(r_itrf, c, self._consider_degree) @ M
         H = np.zeros((self.m, lay.n))
         nb = lay.n_bias
         if self._vector:
@@ -312,7 +334,25 @@ class FieldMeasurementModel:
         H[0, lay.r] = uh @ dudr
         if self._uses_bias:
             H[0, lay.bias] = uh[:nb]
+        if self._consider_degree:
+            H[0, lay.consider] = basis @ uh
         return np.array([norm]), H
+
+
+def _consider_gradient(r_itrf: FloatArray, c: FloatArray, degree: int, step_m: float = 1.0) -> FloatArray:
+    """∂(Σ c_k B_k)/∂r_ITRF (3, 3), nT/m, by central differences of the closed-form basis over ±1 m.
+
+    The basis is a low-degree polynomial ratio (scale ~ r ≈ 7e6 m), so a 1 m step has truncation error
+    ~(1/7e6)² relative and round-off ~1e-16 · |ΔB| / 1 m: both far below anything a c of a few nT can
+    matter for (|Σ c_k ∂B_k/∂r| ≈ 3 |c| / r ≈ 1e-6 nT/m)."""
+    out = np.empty((3, 3))
+    for j in range(3):
+        d = np.zeros(3)
+        d[j] = step_m
+        bp = c @ unit_coefficient_fields_itrf_nT(r_itrf + d, degree)
+        bm = c @ unit_coefficient_fields_itrf_nT(r_itrf - d, degree)
+        out[:, j] = (bp - bm) / (2.0 * step_m)
+    return out
 
 
 class ScalarFieldModel(FieldMeasurementModel):

@@ -746,7 +746,8 @@ class OrbitProcessModel:
         """All states at once: ``x`` (N, n) with noise ``w`` (N, q) from ``t0_s`` to ``t1_s`` → (N, n).
 
         RK4 in equal sub-steps ≤ ``step_s``; w_acc constant over the interval, B* with constant rate
-        w_bstar, biases b + w_bias (module docstring).  A (n,) state with (q,) noise gives (n,).
+        w_bstar, biases b + w_bias, consider parameters unchanged (module docstring).  A (n,) state with
+        (q,) noise gives (n,).
         """
         xa = np.ascontiguousarray(x, dtype=np.float64)
         wa = np.ascontiguousarray(w, dtype=np.float64)
@@ -762,6 +763,8 @@ class OrbitProcessModel:
         out = _rk4_batch(xa, wa, self._nd, lay.has_bstar, lay.bias_start, lay.n_bias,
                          lay.w_bstar if lay.w_bstar is not None else 0, lay.w_bias_start, nsub, h,
                          *self._kernel_args(se))
+        if lay.n_consider:  # consider parameters are constants: carried through unchanged
+            out[:, lay.consider] = xa[:, lay.consider]
         return out[0] if single else out
 
     def propagate_with_stm(self, x: ArrayLike, t0_s: float, t1_s: float

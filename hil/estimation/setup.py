@@ -21,9 +21,16 @@ Choices made here (each documented where it is made):
   rule), set on the force model after ``paper_case``.
 * **Initial state** — ``kepler_to_cartesian`` of ``[orbit]`` with the filter gravity model's GM
   (JGM3), plus ``initial_position_error_km`` (km → m) and ``initial_velocity_error_m_s`` (J2000);
-  B*₀ = ``bstar0``; biases 0.  P₀ = diag(σ_pos² I₃, σ_vel² I₃, σ_B*², σ_bias² I).
+  B*₀ = ``bstar0``; biases 0.  P₀ = diag(σ_pos² I₃, σ_vel² I₃, σ_B*², σ_bias² I, σ_c² I).
 * **Gate** — ``GateConfig(threshold=gate_nis, warmup_updates=gate_warmup_updates)``; ``gate_nis =
   inf`` disables the gate.
+* **Consider parameters** (``consider_field_degree`` 1 or 2) — corrections to the filter field's
+  degree-1(–2) Gauss coefficients, appended to the state with mean 0 and P₀ = σ_c² I
+  (``consider_field_sigma_nT``; σ = 1e-6 nT until the pipeline switches them on after
+  ``consider_field_start_h`` and the end of acquisition), constant, and never updated
+  (``filter.consider``: a Schmidt filter);
+  the scalar model adds their field (:mod:`hil.estimation.field_measurement`).  They widen the
+  covariance by what a field-model error of that size can do to the orbit (SPEC §2).
 * **State constraint** — the posterior mean's B* is clipped to ``bstar_bounds`` (the force already
   clips B* per sigma point, :mod:`hil.estimation.orbit_process`).
 
@@ -60,9 +67,23 @@ from hil.physics.orbits import kepler_to_cartesian
 from hil.physics.time import IERSEOP, PAPER_EOP_2000, ConstantEOP, Time, Timescale
 from hil.scenario import Scenario
 
-__all__ = ["FilterBundle", "bstar_clamp", "build_filter", "filter_timescale"]
+__all__ = ["CONSIDER_OFF_SIGMA_NT", "FilterBundle", "bstar_clamp", "build_filter",
+           "consider_initial_sigma_nT", "filter_timescale"]
 
 FloatArray = NDArray[np.float64]
+
+
+#: σ of the consider parameters before they are switched on (``consider_field_start_h`` > 0), nT: small
+#: enough to have no effect, large enough for P to stay positive definite.
+CONSIDER_OFF_SIGMA_NT = 1e-6
+
+
+def consider_initial_sigma_nT(f: object) -> float:
+    """P₀ σ of the consider parameters: ``consider_field_sigma_nT`` if they are on from the start, else
+    :data:`CONSIDER_OFF_SIGMA_NT` (the pipeline switches them on, :mod:`hil.pipeline`)."""
+    start_h = float(getattr(f, "consider_field_start_h", 0.0))
+    on_at_start = start_h == 0.0 and not bool(getattr(f, "acquisition", False))
+    return float(getattr(f, "consider_field_sigma_nT", 3.0)) if on_at_start else CONSIDER_OFF_SIGMA_NT
 
 
 def filter_timescale(eop: str, epoch_utc: str) -> Timescale:
@@ -153,7 +174,7 @@ def build_filter(scenario: Scenario, *, field_nmax: int | None = None) -> Filter
                        order=f.resolved_gravity_order)
     if force.fixed_bstar_m2_kg is not None:
         force = replace(force, fixed_bstar_m2_kg=f.case_a_bstar_m2_kg)
-    layout = StateLayout.for_filter(f.dynamics, f.estimate_bias)
+    layout = StateLayout.for_filter(f.dynamics, f.estimate_bias, f.consider_field_degree)
     process = OrbitProcessModel(force, cache, layout, step_s=f.integrator_step_s,
                                 sigma_acc_m_s2=f.process_noise_acc_m_s2,
                                 sigma_bstar_rate=f.process_noise_bstar, sigma_bias_nT=f.process_noise_bias_nT,
@@ -175,7 +196,8 @@ def build_filter(scenario: Scenario, *, field_nmax: int | None = None) -> Filter
         x0[layout.bstar] = f.bstar0
     var = np.concatenate([np.full(3, (f.sigma_position_km * 1e3) ** 2), np.full(3, f.sigma_velocity_m_s**2),
                           np.full(int(layout.has_bstar), f.sigma_bstar**2),
-                          np.full(layout.n_bias, f.sigma_bias_nT**2)])
+                          np.full(layout.n_bias, f.sigma_bias_nT**2),
+                          np.full(layout.n_consider, consider_initial_sigma_nT(f) ** 2)])
     P0 = np.diag(var)
     gate = (GateConfig(enabled=False, warmup_updates=f.gate_warmup_updates) if math.isinf(f.gate_nis)
             else GateConfig(threshold=f.gate_nis, warmup_updates=f.gate_warmup_updates))
@@ -187,5 +209,7 @@ def build_filter(scenario: Scenario, *, field_nmax: int | None = None) -> Filter
                                      gate=gate, state_constraint=constraint)
     else:
         filt = ExtendedKalmanFilter(process, measurement, state, gate=gate, state_constraint=constraint)
+    if layout.n_consider:
+        filt.consider = layout.consider
     return FilterBundle(scenario, ts, epoch, env, cache, force, igrf, layout, process, measurement, x0, P0,
                         filt, f.acquisition, f.acquisition_kappa, f.acquisition_underweight)

@@ -5,7 +5,14 @@ State (paper eqs. 1–3, Table 1; bias states of §III.C)::
     x = [ r (3)  m,      J2000 position
           v (3)  m/s,    J2000 velocity
           B*     m²/kg,  inverse ballistic coefficient C_D·A/m        (Cases D, E only)
-          b (n_bias) nT, magnetometer bias, BODY frame: n_bias = 1 → b_x, 3 → (b_x, b_y, b_z) ]
+          b (n_bias) nT, magnetometer bias, BODY frame: n_bias = 1 → b_x, 3 → (b_x, b_y, b_z)
+          c (n_consider) nT, consider parameters: corrections to the filter field's Gauss coefficients
+                         of degree 1 (g10 g11 h11) or 1–2 (+ g20 g21 h21 g22 h22); never updated ]
+
+The consider parameters (``filter.consider_field_degree``) are constant (no process noise) and carried
+only so that their covariance with the orbit is tracked: the filter's gain for them is zero (a Schmidt
+"consider" filter), so they make the covariance honest about the field-model error without trying to
+estimate it (estimating them from a scalar field is what the SPEC §2 prototype saw diverge).
 
 Process noise (the augmented part of the UKF's sigma points, the ``w`` of the EKF's Γ)::
 
@@ -13,7 +20,7 @@ Process noise (the augmented part of the UKF's sigma points, the ``w`` of the EK
           w_bstar          m²/(kg·s),   B* rate:  B*₁ = B*₀ + w_bstar (t₁ − t₀)   (Cases D, E only)
           w_bias (n_bias)  nT,          bias increment per prediction:  b₁ = b₀ + w_bias ]
 
-so ``n = 6 + [B*] + n_bias``, ``q = 3 + [B*] + n_bias`` and the paper's augmented dimension
+so ``n = 6 + [B*] + n_bias + n_consider``, ``q = 3 + [B*] + n_bias`` and the paper's augmented dimension
 ``L = n + q``: 9 (Cases A–C), 11 (D–E), 13 (E with one bias); E with three biases gives 17.
 
     >>> lay = StateLayout(has_bstar=True, n_bias=1)
@@ -30,23 +37,30 @@ from hil.errors import ConfigError
 __all__ = ["StateLayout"]
 
 _AXES = ("x", "y", "z")
+#: Consider-parameter names (hil.geomag.low_degree.COEFFICIENT_LABELS, kept literal here: no import cycle).
+_CONSIDER = ("g10", "g11", "h11", "g20", "g21", "h21", "g22", "h22")
 
 
 @dataclass(frozen=True, slots=True)
 class StateLayout:
     """Index map of the state ``x`` ``(n,)`` and the process noise ``w`` ``(q,)`` (module docstring).
 
-    Parameters: ``has_bstar`` — B* is a state (Cases D, E); ``n_bias`` — 0, 1 (body x axis) or 3 (xyz).
+    Parameters: ``has_bstar`` — B* is a state (Cases D, E); ``n_bias`` — 0, 1 (body x axis) or 3 (xyz);
+    ``n_consider`` — 0, 3 (degree-1) or 8 (degree 1–2 Gauss-coefficient consider parameters).
     Slices are plain ``slice`` objects (use ``x[..., lay.r]`` on ``(n,)`` and ``(N, n)`` alike);
     ``bstar``/``w_bstar`` are integer indices or ``None`` when B* is not estimated.
     """
 
     has_bstar: bool
     n_bias: int = 0
+    n_consider: int = 0
 
     def __post_init__(self) -> None:
         if self.n_bias not in (0, 1, 3):
             raise ConfigError(f"n_bias must be 0, 1 or 3, got {self.n_bias!r}", key="filter.estimate_bias")
+        if self.n_consider not in (0, 3, 8):
+            raise ConfigError(f"n_consider must be 0, 3 or 8, got {self.n_consider!r}",
+                              key="filter.consider_field_degree")
         object.__setattr__(self, "has_bstar", bool(self.has_bstar))
 
     # ------------------------------------------------------------------ state
@@ -81,9 +95,19 @@ class StateLayout:
         return slice(self.bias_start, self.bias_start + self.n_bias)
 
     @property
-    def n(self) -> int:
-        """State dimension n."""
+    def consider_start(self) -> int:
+        """Index of the first consider parameter (after the biases)."""
         return 6 + int(self.has_bstar) + self.n_bias
+
+    @property
+    def consider(self) -> slice:
+        """Consider parameters, nT (empty slice when ``n_consider`` = 0)."""
+        return slice(self.consider_start, self.consider_start + self.n_consider)
+
+    @property
+    def n(self) -> int:
+        """State dimension n (consider parameters included)."""
+        return 6 + int(self.has_bstar) + self.n_bias + self.n_consider
 
     # ------------------------------------------------------------------ noise
     @property
@@ -124,6 +148,7 @@ class StateLayout:
         if self.has_bstar:
             labels.append("bstar_m2_kg")
         labels += [f"bias_{a}_nT" for a in _AXES[: self.n_bias]]
+        labels += [f"consider_d{c}_nT" for c in _CONSIDER[: self.n_consider]]
         return tuple(labels)
 
     @property
@@ -136,10 +161,15 @@ class StateLayout:
         return tuple(labels)
 
     @classmethod
-    def for_filter(cls, dynamics: str, estimate_bias: str) -> StateLayout:
-        """The layout of a scenario's ``[filter]``: B* for Cases D, E; ``estimate_bias`` none | x | xyz."""
+    def for_filter(cls, dynamics: str, estimate_bias: str, consider_field_degree: int = 0) -> StateLayout:
+        """The layout of a scenario's ``[filter]``: B* for Cases D, E; ``estimate_bias`` none | x | xyz;
+        ``consider_field_degree`` 0 (none), 1 (3 parameters) or 2 (8)."""
         nb = {"none": 0, "x": 1, "xyz": 3}.get(estimate_bias)
         if nb is None:
             raise ConfigError(f"estimate_bias = {estimate_bias!r}: allowed none, x, xyz",
                               key="filter.estimate_bias")
-        return cls(has_bstar=dynamics.upper() in ("D", "E"), n_bias=nb)
+        nc = {0: 0, 1: 3, 2: 8}.get(int(consider_field_degree))
+        if nc is None:
+            raise ConfigError(f"consider_field_degree = {consider_field_degree!r}: allowed 0, 1, 2",
+                              key="filter.consider_field_degree")
+        return cls(has_bstar=dynamics.upper() in ("D", "E"), n_bias=nb, n_consider=nc)

@@ -287,6 +287,8 @@ class _GatedFilter:
         self.underweight_p = underweight_p
         self.record_history = bool(record_history)
         self.state_constraint = state_constraint
+        #: Consider states (a slice of x, or None): a Schmidt filter's zero-gain rows, see _finish_update.
+        self.consider: slice | None = None
         self._steps: list[PredictRecord] = []
         self._t = 0.0
         self._x: FloatArray = np.zeros(0)
@@ -397,6 +399,9 @@ class _GatedFilter:
 
     def _set_predicted(self, t1: float, x1: FloatArray, P1: FloatArray, chol: FloatArray,
                        C: FloatArray, rep: RepairRecord | None) -> PredictRecord:
+        if self.consider is not None:  # constants: keep their means exact (the UT mean rounds at 1e-24)
+            x1 = np.array(x1, dtype=float)
+            x1[self.consider] = self._x[self.consider]
         rec = PredictRecord(self._t, t1, self._x, self._P, _readonly(x1), _readonly(P1), _readonly(C),
                             () if rep is None else (rep,))
         if self.record_history:
@@ -495,14 +500,23 @@ class _GatedFilter:
         self._n_consec = 0
         # K = P_xy S⁻¹ (eq. 16) by a solve: S Kᵀ = P_xyᵀ.
         K = Pxy / s if cho is None else cho_solve((cho, True), Pxy.T, check_finite=False).T
+        if self.consider is not None:  # Schmidt: the consider parameters get no gain
+            K = K.copy()
+            K[self.consider] = 0.0
         x1 = self._x + K @ nu
         constrained = False
         if self.state_constraint is not None:
             xc = np.asarray(self.state_constraint(x1), dtype=float)
             constrained = xc is not x1 and not np.array_equal(xc, x1)  # identity: unchanged, no compare
             x1 = xc
-        P1, chol, rep = robust_cholesky(self._posterior_cov(K, S, Pxy, Pyy, H), stage="update",
-                                        fallback_variances=np.diagonal(self._P))
+        if self.consider is None:
+            P_post = self._posterior_cov(K, S, Pxy, Pyy, H)
+        else:
+            # any gain: P − K P_xyᵀ − P_xy Kᵀ + K S Kᵀ.  With the consider rows of K zeroed this leaves
+            # P_cc unchanged, gives P_xc − K_x P_cyᵀ, and P_xx − P_xy,x S⁻¹ P_xy,xᵀ as without them.
+            KS = K @ S
+            P_post = self._P - K @ Pxy.T - Pxy @ K.T + KS @ K.T
+        P1, chol, rep = robust_cholesky(P_post, stage="update", fallback_variances=np.diagonal(self._P))
         self._x = _readonly(x1)
         self._P = _readonly(P1)
         self._chol = chol
