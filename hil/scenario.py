@@ -558,7 +558,7 @@ class FilterSpec:
                                                     nominal value)
     ``consider_field_degree``        0              Schmidt consider parameters on the filter field's
                                                     Gauss coefficients of degree 1 (3) or 1–2 (8);
-                                                    0 = off; scalar measurement only, [0, 2]
+                                                    0 = off, [0, 2]
     ``consider_field_sigma_nT``      3.0            their a-priori 1σ, nT, (0, 1e4]
     ``consider_field_start_h``       0.0            switch them on this long after the start, h, and
                                                     not before acquisition ends; until then their σ
@@ -611,7 +611,7 @@ class FilterSpec:
         c.choice("dynamics", DYNAMICS_CASES)
         c.choice("field_model", FIELD_MODELS)
         bias = c.choice("estimate_bias", tuple(_N_BIAS))
-        cdeg = c.integer("consider_field_degree", lo=0, hi=2)
+        c.integer("consider_field_degree", lo=0, hi=2)
         c.number("consider_field_sigma_nT", lo=0.0, hi=1e4, lo_open=True)
         c.number("consider_field_start_h", lo=0.0, hi=1e4)
         c.vector("initial_position_error_km", 3, lo=-1e5, hi=1e5)
@@ -663,10 +663,6 @@ class FilterSpec:
         if meas == "scalar_bias" and bias == "none":
             raise ConfigError("filter.measurement = 'scalar_bias': needs estimate_bias = 'x' or 'xyz' "
                               "(or use 'scalar')", key="filter.measurement")
-        if cdeg and self.resolved_measurement != "scalar":
-            raise ConfigError(f"filter.consider_field_degree = {cdeg}: works with the scalar |B| model only "
-                              f"(measurement is {self.resolved_measurement!r})",
-                              key="filter.consider_field_degree")
         c.number("integrator_step_s", lo=0.0, hi=600.0, lo_open=True)
         c.opt_integer("gravity_degree", lo=0, hi=GRAVITY_MODELS["JGM3"])
         c.opt_integer("gravity_order", lo=0, hi=GRAVITY_MODELS["JGM3"])

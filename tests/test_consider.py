@@ -208,13 +208,47 @@ def test_scalar_model_adds_the_corrections_of_the_gauss_coefficients() -> None:
     np.testing.assert_allclose(batch, one, rtol=1e-14)
 
 
-def test_consider_needs_the_scalar_model() -> None:
-    with pytest.raises(ConfigError, match="consider_field_degree"):
-        parse_scenario(SCEN + 'estimate_bias = "x"\n')
+def test_bad_consider_settings() -> None:
     with pytest.raises(ConfigError, match="consider_field_degree"):
         parse_scenario(SCEN.replace("= 2", "= 3", 1))
     with pytest.raises(ConfigError):
         StateLayout(True, 0, 5)
+
+
+@pytest.mark.parametrize("measurement", ["scalar_bias", "vector"])
+def test_attitude_models_rotate_the_corrections_into_the_body_frame(measurement: str) -> None:
+    """u = A Mᵀ (B + Σ c_k B_k)(M r) + b for the bias and vector models; ∂u/∂c by central differences
+    (u is linear in c, so they are exact to rounding)."""
+    from hil.physics.attitude import quat_to_matrix
+
+    text = SCEN + f'estimate_bias = "x"\nmeasurement = "{measurement}"\n'
+    b = build_filter(parse_scenario(text))
+    lay = b.layout
+    assert lay.consider == slice(8, 16)
+    q = np.array([0.9, 0.1, -0.3, 0.2])
+    q /= np.linalg.norm(q)
+    mdl = b.measurement.for_sample(q)
+    t_s = 900.0
+    x = b.x0.copy()
+    x[lay.bias] = 12.0
+    x[lay.consider] = np.linspace(-4.0, 4.0, 8)
+    M, _ = b.measurement.prepared_field(t_s)
+    dy = float(b.env_cache.lookup(np.array([t_s])).decimal_year[0])
+    g, h = b.igrf.coefficients(dy)
+    g, h = g.copy(), h.copy()
+    for k, lab in enumerate(COEFFICIENT_LABELS):
+        (g if lab[0] == "g" else h)[int(lab[1]), int(lab[2])] += x[lay.consider][k]
+    u = quat_to_matrix(q) @ M.T @ field_itrf_nT(M @ x[lay.r], g, h) + np.array([12.0, 0.0, 0.0])
+    want = u if measurement == "vector" else np.array([np.linalg.norm(u)])
+    got = mdl.predict(x, t_s)
+    np.testing.assert_allclose(got, want, rtol=1e-12)
+    y, H = mdl.predict_with_jacobian(x, t_s)
+    np.testing.assert_allclose(y, want, rtol=1e-12)
+    for k in range(8):
+        d = np.zeros(lay.n)
+        d[8 + k] = 0.5
+        fd = (mdl.predict(x + d, t_s) - mdl.predict(x - d, t_s)) / 1.0
+        np.testing.assert_allclose(H[:, 8 + k], fd, rtol=1e-6, atol=1e-9)
 
 
 def test_pipeline_switches_the_consider_block_on_after_start_h(tmp_path: Path) -> None:

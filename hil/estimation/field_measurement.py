@@ -32,11 +32,12 @@ Attitude binding: the attitude changes per sample, the model object does not.
 ``model.for_sample(q_body_from_j2000)`` returns a shallow copy bound to that attitude (sharing the
 caches) to pass as ``filter.update(y, t, model=bound)``; the scalar model returns itself.
 
-Consider parameters (scalar model only; :mod:`hil.estimation.state_layout`): with corrections c (K,) nT to
-the filter field's degree-1(–2) Gauss coefficients in the state, the model is
-``h = |B_IGRF(M r) + Σ_k c_k B_k(M r)|`` with ``B_k`` the field of a unit coefficient
-(:func:`hil.geomag.low_degree.unit_coefficient_fields_itrf_nT`), and ``∂h/∂c_k = B̂ · B_k``.  The filter
-never updates c (zero gain); it only carries its covariance with the orbit.
+Consider parameters (:mod:`hil.estimation.state_layout`): with corrections c (K,) nT to the filter field's
+degree-1(–2) Gauss coefficients in the state, every model uses ``B_IGRF(M r) + Σ_k c_k B_k(M r)`` for the
+field, ``B_k`` the field of a unit coefficient
+(:func:`hil.geomag.low_degree.unit_coefficient_fields_itrf_nT`): ``∂u/∂c_k = C B_k`` (vector),
+``û · C B_k`` (scalar).  The filter never updates c (zero gain); it only carries its covariance with the
+orbit.
 
 Measurement noise: ``R = σ² I_m`` (``sigma_nT`` per component; for the scalar models the magnitude
 of a vector with isotropic per-axis noise σ has, to first order, noise σ as well).
@@ -223,9 +224,6 @@ class FieldMeasurementModel:
         if self._uses_bias and layout.n_bias == 0:
             raise ConfigError(f"{type(self).__name__} needs bias states (estimate_bias = x or xyz)",
                               key="filter.estimate_bias")
-        if layout.n_consider and (self._uses_attitude or self.m != 1):
-            raise ConfigError("consider parameters (consider_field_degree) work with the scalar |B| model "
-                              "only", key="filter.consider_field_degree")
         self._consider_degree = {0: 0, 3: 1, 8: 2}[layout.n_consider]
 
     # ----------------------------------------------------------------- attitude
@@ -291,10 +289,10 @@ class FieldMeasurementModel:
         C = self._c_matrix(M)
         r = np.ascontiguousarray(x2[:, self.layout.r])
         if self._consider_degree:
-            b = _predict_batch(r, M, C, self._bias3(x2), cb, self.igrf.nmax, True)  # B_ITRF (C = I, b = 0)
-            basis = unit_coefficient_fields_itrf_nT(r @ M.T, self._consider_degree)  # (N, K, 3)
-            b = b + np.einsum("nk,nki->ni", x2[:, self.layout.consider], basis)
-            y = np.sqrt(np.einsum("ni,ni->n", b, b)).reshape(-1, 1)
+            u = _predict_batch(r, M, C, self._bias3(x2), cb, self.igrf.nmax, True)  # u = C B + b (N, 3)
+            basis = unit_coefficient_fields_itrf_nT(r @ M.T, self._consider_degree)  # (N, K, 3) ITRF
+            u = u + np.einsum("nk,nki->ni", x2[:, self.layout.consider], basis) @ C.T
+            y = u if self._vector else np.sqrt(np.einsum("ni,ni->n", u, u)).reshape(-1, 1)
         else:
             y = _predict_batch(r, M, C, self._bias3(x2), cb, self.igrf.nmax, self._vector)
         return y[0] if single else y
@@ -317,17 +315,19 @@ class FieldMeasurementModel:
         b3 = self._bias3(xa.reshape(1, -1))[0]
         u = C @ b_itrf + b3
         dudr = C @ G @ M
-        if self._consider_degree:  # scalar model (C = I): u = B + Σ c_k B_k; ∂u/∂r gains Σ c_k ∂B_k/∂r
-            basis = unit_coefficient_fields_itrf_nT(r_itrf, self._consider_degree)  # (K, 3)
+        if self._consider_degree:  # u = C (B + Σ c_k B_k) + b; ∂u/∂r gains C (Σ c_k ∂B_k/∂r) M
+            basis_c = unit_coefficient_fields_itrf_nT(r_itrf, self._consider_degree) @ C.T  # (K, 3): C B_k
             c = xa[lay.consider]
-            u = u + c @ basis
-            dudr = dudr + _consider_gradient(r_itrf, c, self._consider_degree) @ M
+            u = u + c @ basis_c
+            dudr = dudr + C @ _consider_gradient(r_itrf, c, self._consider_degree) @ M
         H = np.zeros((self.m, lay.n))
         nb = lay.n_bias
         if self._vector:
             H[:, lay.r] = dudr
             if nb:
                 H[:nb, lay.bias] = np.eye(nb)
+            if self._consider_degree:
+                H[:, lay.consider] = basis_c.T
             return u, H
         norm = float(np.linalg.norm(u))
         uh = u / norm
@@ -335,7 +335,7 @@ class FieldMeasurementModel:
         if self._uses_bias:
             H[0, lay.bias] = uh[:nb]
         if self._consider_degree:
-            H[0, lay.consider] = basis @ uh
+            H[0, lay.consider] = basis_c @ uh
         return np.array([norm]), H
 
 
