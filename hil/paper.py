@@ -38,7 +38,10 @@ Verdict (:func:`verdict`, the done criteria)
   12 s, ≤ 3 km at 60 s).  The 12 s recording ``recordings/magsat-1980-02-02`` (seed 1980) is the
   headline; with ``--seeds`` it is regenerated with those seeds too.  The 60 s variant keeps every
   5th sample (re-encoded with consecutive counters, as a 60 s sensor would send them) and sets
-  ``acquisition_underweight = 1.0`` (SPEC §2: underweighting is needed at 12 s, harmful at 60 s).
+  ``acquisition_underweight = 2.0`` for both filters (the recording's 12 s setting is 10; SPEC §2 saw
+  underweighting harmful at 60 s for its UKF.  Measured here on the recording at 60 s: the UKF is
+  insensitive to it, max 24–36 h 5.05 / 5.00 / 5.04 km for f = 1 / 2 / 3, while the EKF diverges with
+  f = 1 (10⁴ km) and converges with f = 2–5 (max 5.1–5.4 km); f = 2 keeps one tuning for both).
 * Realistic-regime rows are reported, never judged (the paper has no such numbers).
 
 Extras
@@ -244,11 +247,11 @@ ROWS: tuple[PaperRow, ...] = (
 MAGSAT_ROWS: tuple[PaperRow, ...] = (
     PaperRow("magsat-ukf-12s", "magsat", "UKF 12 s", "magsat", None, 2.0, criterion="magsat"),
     PaperRow("magsat-ukf-60s", "magsat", "UKF 60 s", "magsat", None, 3.0, criterion="magsat", sample_every=5,
-             overrides=(("acquisition_underweight", 1.0),)),
+             overrides=(("acquisition_underweight", 2.0),)),
     PaperRow("magsat-ekf-12s", "magsat", "EKF 12 s", "magsat", None, 4.0, filter_type="ekf",
              criterion="magsat_ekf"),
     PaperRow("magsat-ekf-60s", "magsat", "EKF 60 s", "magsat", None, None, filter_type="ekf",
-             criterion="magsat_ekf", sample_every=5, overrides=(("acquisition_underweight", 1.0),)),
+             criterion="magsat_ekf", sample_every=5, overrides=(("acquisition_underweight", 2.0),)),
 )
 
 #: Fig. 1 / Table 2 at 400 km for the other dynamic models: paper avg (max), km.
@@ -345,6 +348,7 @@ def aggregate_runs(row: PaperRow, runs: Sequence[dict[str, Any]], window: str = 
         "coverage_cross": _spread(col("sigma_coverage_cross")),
         "nis_mean": _spread(col("nis_mean")),
         "time_to_5km_h": _spread(col("time_to_5km_h")),
+        "first_below_5km_h": _spread(col("first_below_5km_h")),
         "nis_consistent": f"{sum(1 for s in st if s.get('nis_consistent'))}/{len(st)}",
         "errors": [r["error"] for r in runs if r.get("error")],
     }
@@ -1085,8 +1089,9 @@ def render_markdown(res: dict[str, Any]) -> str:
         L += ["## MAGSAT-like recording (realistic by construction: filter IGRF3 vs DGRF1980 + crustal + "
               "external + jumps; ~1000 km / 1 km/s initial error)", "",
               f"Seeds {st['magsat_seeds']} ({MAGSAT_RECORDING_SEED} = the shipped recording, Fig. 5).", "",
-              "| row | paper | time to < 5 km, h (recording; seeds) | max 24–36 h (recording; seeds) | "
-              "avg 20–48 h | σ_pos 24–36 h | 3σ cov R/A/C | verdict |", "|---|---|---|---|---|---|---|---|"]
+              "| row | paper | < 5 km for good from, h (recording; seeds) | first < 5 km, h (seeds) | "
+              "max 24–36 h (recording; seeds) | avg 20–48 h | σ_pos 24–36 h | 3σ cov R/A/C | verdict |",
+              "|---|---|---|---|---|---|---|---|---|"]
         for r in mg:
             a = r["regimes"]["realistic"]
             rec = a.get("recording") or {}
@@ -1094,7 +1099,7 @@ def render_markdown(res: dict[str, Any]) -> str:
             t5s = "" if t5["n"] == len(a["seeds"]) else f" ({t5['n_failed']} never)"
             pre = "t<5 km ≤ 12 h; " if r["filter"] == "ukf" and "12" in r["id"] else ""
             L.append(f"| {r['id']} | {pre}{_paper(r)} | {_f(rec.get('time_to_5km_h'), '.1f')}; "
-                     f"{_ms(t5, '.1f')}{t5s} | "
+                     f"{_ms(t5, '.1f')}{t5s} | {_ms(a.get('first_below_5km_h') or {}, '.1f')} | "
                      f"{_f(rec.get('rss_max_km'))}; {_ms(a['max_km'])} | {_ms(a['w20_48']['avg_km'])} | "
                      f"{_ms(a['sigma_pos_km'])} | {_cov(a)} | **{r['verdict']['status']}**: "
                      f"{r['verdict']['reason']} |")

@@ -25,6 +25,7 @@ truth's RSW frame):
 ``sigma_coverage_{radial,along,cross}``  fraction of window samples with |error| ≤ 3σ on that axis
                             (a consistent Gaussian filter: 0.997)
 ``time_to_5km_h``           first time after which the RSS stays below 5 km (None if it ends above)
+``first_below_5km_h``       first time the RSS is below 5 km at all (None if never)
 ``acquisition_exit_h``      when the filter left acquisition mode (None: never in it / never left)
 =========================== ===================================================================
 
@@ -214,7 +215,8 @@ def review_stats(path: str | Path, window_h: tuple[float, float] = DEFAULT_WINDO
                "radial_rms_km", "along_rms_km", "cross_rms_km")
     if track is None or not len(track):
         out.update(dict.fromkeys(keys_km))
-        out.update({"n_window": 0, "time_to_5km_h": None, "error_source": None, "final_rss_km": None,
+        out.update({"n_window": 0, "time_to_5km_h": None, "first_below_5km_h": None, "error_source": None,
+                    "final_rss_km": None,
                     "nees_mean": None, "nees_pos_mean": None, "nees_interval_95": None,
                     "nees_pos_interval_95": None, "sigma_coverage_radial": None, "sigma_coverage_along": None,
                     "sigma_coverage_cross": None})
@@ -227,7 +229,9 @@ def review_stats(path: str | Path, window_h: tuple[float, float] = DEFAULT_WINDO
     nees_w = track.nees[w][np.isfinite(track.nees[w])]
     neesp_w = track.nees_pos[w][np.isfinite(track.nees_pos[w])]
     t5 = time_below_h(track.t_h, track.rss_km, ACQUIRED_KM)
+    below = np.flatnonzero(np.asarray(track.rss_km, dtype=float) < ACQUIRED_KM)
     out.update({
+        "first_below_5km_h": float(track.t_h[below[0]]) if below.size else None,
         "error_source": track.source, "n_window": int(w.sum()),
         "rss_mean_km": float(rss.mean()), "rss_rms_km": float(np.sqrt(np.mean(rss**2))),
         "rss_max_km": float(rss.max()),

@@ -70,6 +70,8 @@ def test_review_stats_match_the_error_records(fake_run: dict[str, Any]) -> None:
         assert st[f"{k}_max_km"] == pytest.approx(np.abs(rsw[w, i]).max(), rel=1e-12)
         assert st[f"sigma_coverage_{k}"] == pytest.approx(np.mean(np.abs(rsw[w, i]) <= sig3[w, i]))
     assert st["time_to_5km_h"] == time_below_h(t_h, rss, 5.0)
+    below = np.flatnonzero(rss < 5.0)
+    assert st["first_below_5km_h"] == (t_h[below[0]] if below.size else None)
     assert st["n_updates"] == N - 1 and st["n_rejected"] == 0 and st["n_input_rejects"] == 1
     # a consistent linear filter: NIS mean inside its 95 % interval, NEES near its dof
     assert st["nis_dof"] == 3 and st["nis_consistent"] is True
