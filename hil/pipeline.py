@@ -466,8 +466,7 @@ class Pipeline:
         self._t_start_s = float(self.filter.t_s)
         self.transitions: list[AcquisitionTransition] = []
         # consider parameters (filter.consider_field_*): on from the start, or switched on later
-        lay_nc = int(getattr(self.layout, "n_consider", 0))
-        self._consider_pending = bool(lay_nc) and (fs.consider_field_start_h > 0.0 or fs.acquisition)
+        self._consider_pending = fs.n_consider > 0 and not fs.consider_on_at_start
         # time / continuity
         self._last_t_ms: int | None = None
         self._last_counter: int | None = None

@@ -686,6 +686,12 @@ class FilterSpec:
         return _N_BIAS[self.estimate_bias]
 
     @property
+    def consider_on_at_start(self) -> bool:
+        """Consider parameters with their a-priori σ from t = 0 (else the pipeline switches them on after
+        ``consider_field_start_h`` and the end of acquisition); False when there are none."""
+        return self.n_consider > 0 and self.consider_field_start_h == 0.0 and not self.acquisition
+
+    @property
     def n_consider(self) -> int:
         """Number of consider parameters: 0, 3 (degree 1) or 8 (degrees 1–2)."""
         return {0: 0, 1: 3, 2: 8}[int(self.consider_field_degree)]

@@ -29,7 +29,7 @@ Choices made here (each documented where it is made):
   (``consider_field_sigma_nT``; σ = 1e-6 nT until the pipeline switches them on after
   ``consider_field_start_h`` and the end of acquisition), constant, and never updated
   (``filter.consider``: a Schmidt filter);
-  the scalar model adds their field (:mod:`hil.estimation.field_measurement`).  They widen the
+  the measurement models add their field (:mod:`hil.estimation.field_measurement`).  They widen the
   covariance by what a field-model error of that size can do to the orbit (SPEC §2).
 * **State constraint** — the posterior mean's B* is clipped to ``bstar_bounds`` (the force already
   clips B* per sigma point, :mod:`hil.estimation.orbit_process`).
@@ -65,7 +65,7 @@ from hil.geomag.shc import load_generation
 from hil.physics.forces import Environment, ForceModel, paper_case
 from hil.physics.orbits import kepler_to_cartesian
 from hil.physics.time import IERSEOP, PAPER_EOP_2000, ConstantEOP, Time, Timescale
-from hil.scenario import Scenario
+from hil.scenario import FilterSpec, Scenario
 
 __all__ = ["CONSIDER_OFF_SIGMA_NT", "FilterBundle", "bstar_clamp", "build_filter",
            "consider_initial_sigma_nT", "filter_timescale"]
@@ -78,12 +78,11 @@ FloatArray = NDArray[np.float64]
 CONSIDER_OFF_SIGMA_NT = 1e-6
 
 
-def consider_initial_sigma_nT(f: object) -> float:
-    """P₀ σ of the consider parameters: ``consider_field_sigma_nT`` if they are on from the start, else
-    :data:`CONSIDER_OFF_SIGMA_NT` (the pipeline switches them on, :mod:`hil.pipeline`)."""
-    start_h = float(getattr(f, "consider_field_start_h", 0.0))
-    on_at_start = start_h == 0.0 and not bool(getattr(f, "acquisition", False))
-    return float(getattr(f, "consider_field_sigma_nT", 3.0)) if on_at_start else CONSIDER_OFF_SIGMA_NT
+def consider_initial_sigma_nT(f: FilterSpec) -> float:
+    """P₀ σ of the consider parameters: ``consider_field_sigma_nT`` if they are on from the start
+    (:attr:`~hil.scenario.FilterSpec.consider_on_at_start`), else :data:`CONSIDER_OFF_SIGMA_NT` (the
+    pipeline switches them on, :mod:`hil.pipeline`)."""
+    return f.consider_field_sigma_nT if f.consider_on_at_start else CONSIDER_OFF_SIGMA_NT
 
 
 def filter_timescale(eop: str, epoch_utc: str) -> Timescale:
