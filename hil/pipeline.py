@@ -30,8 +30,9 @@ Where each check lives (one place each)
   at or before the last one it processed with the assembler's own codes (``time_duplicate``,
   ``time_out_of_order``), and a sample before the filter's initial epoch as ``before_epoch``.
   In an uninterrupted run this guard never fires (the assembler caught it first).
-* Outliers and jumps: the filter's NIS gate (a residual with ``accepted = False``, counted in
-  ``gate_rejects``, never an input reject).
+* Outliers and jumps: the filter's NIS gate, and with ``filter.step_window`` its step detector
+  for jumps that persist (``step_detected``; armed only outside acquisition) — a residual with
+  ``accepted = False``, counted in ``gate_rejects``, never an input reject.
 
 Acquisition mode (SPEC §2, scenario ``[filter] acquisition*``)
 --------------------------------------------------------------
@@ -491,6 +492,8 @@ class Pipeline:
         """Set κ and underweighting for the current mode on the filter."""
         fs = self.scenario.filter
         f = self.filter
+        if f.step_detector is not None:  # the step detector watches converged innovations only
+            f.step_detector.armed = not self.acquiring
         if self.acquiring:
             if hasattr(f, "set_scaling"):
                 f.set_scaling(kappa=fs.acquisition_kappa)

@@ -563,6 +563,12 @@ class FilterSpec:
     ``consider_field_start_h``       0.0            switch them on this long after the start, h, and
                                                     not before acquisition ends; until then their σ
                                                     is 1e-6 nT (no effect), [0, 1e4]
+    ``step_window``                  0              persistent-step detector (hil.estimation.gating):
+                                                    window N of whitened innovations; 0 = off,
+                                                    [0, 10000]; never armed during acquisition
+    ``step_threshold_sigma``         4.5            alarm when |Σ z| / √N exceeds this, (0, 100]
+    ``step_release_sigma``           2.0            release below this, [0, threshold)
+    ``step_max_hold``                150            … or after this many held samples, [1, 1e9]
     ================================ ============== ==============================================
     """
 
@@ -604,6 +610,10 @@ class FilterSpec:
     consider_field_degree: int = 0
     consider_field_sigma_nT: float = 3.0
     consider_field_start_h: float = 0.0
+    step_window: int = 0
+    step_threshold_sigma: float = 4.5
+    step_release_sigma: float = 2.0
+    step_max_hold: int = 150
 
     def __post_init__(self) -> None:
         c = _Check(self, self._TABLE)
@@ -614,6 +624,13 @@ class FilterSpec:
         c.integer("consider_field_degree", lo=0, hi=2)
         c.number("consider_field_sigma_nT", lo=0.0, hi=1e4, lo_open=True)
         c.number("consider_field_start_h", lo=0.0, hi=1e4)
+        c.integer("step_window", lo=0, hi=10000)
+        thr = c.number("step_threshold_sigma", lo=0.0, hi=100.0, lo_open=True)
+        rel = c.number("step_release_sigma", lo=0.0, hi=100.0)
+        if not rel < thr:
+            raise ConfigError(f"filter.step_release_sigma = {_show(rel)}: must be below step_threshold_sigma "
+                              f"({_show(thr)})", key="filter.step_release_sigma")
+        c.integer("step_max_hold", lo=1, hi=10**9)
         c.vector("initial_position_error_km", 3, lo=-1e5, hi=1e5)
         c.vector("initial_velocity_error_m_s", 3, lo=-1e5, hi=1e5)
         c.number("sigma_position_km", lo=0.0, hi=1e5, lo_open=True)

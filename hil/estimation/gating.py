@@ -22,7 +22,20 @@ Reasons (the ``reason`` field of :class:`GateDecision` and of the filters' updat
 ``"non_finite_measurement"``            rejected: NaN/inf in the measurement (never a silent update)
 ``"non_finite_prediction"``             rejected: NaN/inf in the predicted measurement or its covariance
 ``"innovation_covariance_not_pd"``      rejected: S not positive definite (cannot normalise)
+``"step_detected"``                     rejected: inside the NIS gate, but part of a persistent step
+                                        (:class:`StepDetector`)
 ======================================  ==============================================================
+
+Steps (jumps that persist).  A measurement jump of a few σ that lasts minutes (a magnetometer step, a
+field-aligned current) passes a per-sample gate: each sample is only ~2σ off, yet a hundred of them in
+a row pull the orbit kilometres along-track.  :class:`StepDetector` watches the *sum* of the last N
+whitened innovations z_k = L_k⁻¹ ν_k (L_k L_kᵀ = S_k): for a consistent filter the z_k are white N(0, 1),
+so T = |Σ z_k| / √N is |N(0, 1)| per component, while a step of size d (in units of √S) gives
+T ≈ d √N.  When T exceeds ``threshold_sigma`` (any component) the detector holds: this and every
+following sample are rejected (reason ``"step_detected"``) while their z keep filling the window, until
+T falls below ``release_sigma`` (the step is over) or ``max_hold`` samples have been held; the window
+then starts empty.  Samples the NIS gate rejects never enter the window.  The z of the samples already
+taken before the alarm are not undone (at most N, a fraction of a typical step).
 """
 
 from __future__ import annotations
@@ -46,10 +59,13 @@ __all__ = [
     "REASON_NONFINITE_MEASUREMENT",
     "REASON_NONFINITE_PREDICTION",
     "REASON_S_NOT_PD",
+    "REASON_STEP",
     "REASON_WARMUP",
     "GateConfig",
     "GateDecision",
     "InnovationGate",
+    "StepConfig",
+    "StepDetector",
     "chi2_quantile",
     "normalised_innovation_squared",
 ]
@@ -61,6 +77,7 @@ REASON_NIS = "nis_above_threshold"
 REASON_NONFINITE_MEASUREMENT = "non_finite_measurement"
 REASON_NONFINITE_PREDICTION = "non_finite_prediction"
 REASON_S_NOT_PD = "innovation_covariance_not_pd"
+REASON_STEP = "step_detected"
 
 
 def chi2_quantile(probability: float, dof: int) -> float:
@@ -164,3 +181,95 @@ class InnovationGate:
     def invalid(reason: str, dof: int, nis: float = math.nan) -> GateDecision:
         """A rejection that did not reach the threshold test (non-finite data, S not PD)."""
         return GateDecision(False, reason, nis, math.nan, dof)
+
+
+@dataclass(frozen=True, slots=True)
+class StepConfig:
+    """Step-detector settings (module docstring): ``window`` N samples (0 = off), alarm when
+    T = |Σ z| / √N exceeds ``threshold_sigma``, release when it falls below ``release_sigma`` or after
+    ``max_hold`` held samples."""
+
+    window: int = 0
+    threshold_sigma: float = 4.5
+    release_sigma: float = 2.0
+    max_hold: int = 150
+
+    def __post_init__(self) -> None:
+        if self.window < 0:
+            raise ConfigError(f"step window must be ≥ 0, got {self.window!r}", key="filter.step_window")
+        if not (math.isfinite(self.threshold_sigma) and self.threshold_sigma > 0.0):
+            raise ConfigError(f"step threshold must be a positive number, got {self.threshold_sigma!r}",
+                              key="filter.step_threshold_sigma")
+        if not (0.0 <= self.release_sigma < self.threshold_sigma):
+            raise ConfigError(f"step release {self.release_sigma!r} must be in [0, threshold "
+                              f"{self.threshold_sigma!r})", key="filter.step_release_sigma")
+        if self.max_hold < 1:
+            raise ConfigError(f"step max_hold must be ≥ 1, got {self.max_hold!r}", key="filter.step_max_hold")
+
+
+class StepDetector:
+    """Windowed sum of whitened innovations; holds (rejects) samples during a persistent step.
+
+    ``armed``: set by the owner (the pipeline disarms it during acquisition, when innovations are
+    rightly large and correlated); a disarmed detector forgets its window.  Its state —
+    the window and the hold count — is part of the filter state (:meth:`to_dict`, :meth:`load`), so a
+    resumed run holds the same samples as an uninterrupted one.
+
+    >>> d = StepDetector(StepConfig(window=4, threshold_sigma=3.0, release_sigma=1.0, max_hold=10))
+    >>> [d.observe(np.array([z])) for z in (0.1, -0.2, 0.3, 0.0)]
+    [False, False, False, False]
+    >>> [d.observe(np.array([2.5])) for _ in range(4)]   # T = 1.3, 2.65, 3.75 (alarm), 5.0
+    [False, False, True, True]
+    >>> d.holding, [d.observe(np.array([0.0])) for _ in range(4)]   # T = 3.75, 2.5, 1.25, 0 (released)
+    (2, [True, True, True, False])
+    """
+
+    def __init__(self, config: StepConfig) -> None:
+        self.config = config
+        self.armed = True
+        self._z: list[FloatArray] = []
+        self._hold = 0
+
+    @property
+    def holding(self) -> int:
+        """Samples held so far in the current step (0 = not holding)."""
+        return self._hold
+
+    def statistic(self) -> float:
+        """T = max over components of |Σ z| / √N over the current window (0 when empty)."""
+        if not self._z:
+            return 0.0
+        return float(np.max(np.abs(np.sum(self._z, axis=0)))) / math.sqrt(len(self._z))
+
+    def observe(self, z: FloatArray) -> bool:
+        """Add one accepted-by-the-gate sample's whitened innovation ``z`` (m,); True = reject it."""
+        cfg = self.config
+        if not self.armed or cfg.window == 0:
+            self._z.clear()
+            self._hold = 0
+            return False
+        self._z.append(np.array(z, dtype=np.float64).reshape(-1))
+        if len(self._z) > cfg.window:
+            del self._z[0]
+        t = self.statistic()
+        if self._hold:
+            if t < cfg.release_sigma or self._hold >= cfg.max_hold:
+                self._hold = 0
+                self._z.clear()
+                return False
+            self._hold += 1
+            return True
+        if len(self._z) == cfg.window and t > cfg.threshold_sigma:
+            self._hold = 1
+            return True
+        return False
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-safe state: ``{"z": [[...], ...], "hold": int}`` (floats round-trip exactly)."""
+        return {"z": [z.tolist() for z in self._z], "hold": self._hold}
+
+    def load(self, d: dict[str, Any] | None) -> None:
+        """Restore :meth:`to_dict` output (None: empty window, not holding)."""
+        d = d or {}
+        self._z = [np.asarray(z, dtype=np.float64).reshape(-1) for z in d.get("z", [])]
+        self._hold = int(d.get("hold", 0))

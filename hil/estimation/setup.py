@@ -23,7 +23,9 @@ Choices made here (each documented where it is made):
   (JGM3), plus ``initial_position_error_km`` (km → m) and ``initial_velocity_error_m_s`` (J2000);
   B*₀ = ``bstar0``; biases 0.  P₀ = diag(σ_pos² I₃, σ_vel² I₃, σ_B*², σ_bias² I, σ_c² I).
 * **Gate** — ``GateConfig(threshold=gate_nis, warmup_updates=gate_warmup_updates)``; ``gate_nis =
-  inf`` disables the gate.
+  inf`` disables the gate.  ``step_window`` > 0 adds a
+  :class:`~hil.estimation.gating.StepDetector` (``step_threshold_sigma``, ``step_release_sigma``,
+  ``step_max_hold``) behind it; the pipeline arms it only outside acquisition.
 * **Consider parameters** (``consider_field_degree`` 1 or 2) — corrections to the filter field's
   degree-1(–2) Gauss coefficients, appended to the state with mean 0 and P₀ = σ_c² I
   (``consider_field_sigma_nT``; σ = 1e-6 nT until the pipeline switches them on after
@@ -56,7 +58,7 @@ from hil.estimation.field_measurement import (
     ScalarFieldModel,
     VectorFieldModel,
 )
-from hil.estimation.gating import GateConfig
+from hil.estimation.gating import GateConfig, StepConfig, StepDetector
 from hil.estimation.orbit_process import EnvironmentCache, OrbitProcessModel
 from hil.estimation.state_layout import StateLayout
 from hil.estimation.ukf import FilterState, UnscentedKalmanFilter
@@ -210,5 +212,9 @@ def build_filter(scenario: Scenario, *, field_nmax: int | None = None) -> Filter
         filt = ExtendedKalmanFilter(process, measurement, state, gate=gate, state_constraint=constraint)
     if layout.n_consider:
         filt.consider = layout.consider
+    if f.step_window:
+        filt.step_detector = StepDetector(StepConfig(
+            window=f.step_window, threshold_sigma=f.step_threshold_sigma, release_sigma=f.step_release_sigma,
+            max_hold=f.step_max_hold))
     return FilterBundle(scenario, ts, epoch, env, cache, force, igrf, layout, process, measurement, x0, P0,
                         filt, f.acquisition, f.acquisition_kappa, f.acquisition_underweight)

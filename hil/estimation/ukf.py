@@ -75,9 +75,11 @@ from hil.estimation.gating import (
     REASON_NONFINITE_MEASUREMENT,
     REASON_NONFINITE_PREDICTION,
     REASON_S_NOT_PD,
+    REASON_STEP,
     GateConfig,
     GateDecision,
     InnovationGate,
+    StepDetector,
 )
 from hil.estimation.sigma_points import (
     KAPPA_3_MINUS_L,
@@ -109,7 +111,7 @@ __all__ = [
 #: An update at ``t_s`` must match the state epoch to within this (else: predict first).
 UPDATE_TIME_TOLERANCE_S = 1e-6
 
-_STATE_KEYS = ("t_s", "x", "P", "n_updates", "n_rejected", "n_consecutive_rejected")
+_STATE_KEYS = ("t_s", "x", "P", "n_updates", "n_rejected", "n_consecutive_rejected", "step_detector")
 
 
 class ProcessModel(Protocol):
@@ -148,8 +150,9 @@ class FilterState:
     ``t_s``: epoch in seconds on the caller's time scale (the filter only takes differences);
     ``x`` ``(n,)``; ``P`` ``(n, n)``; ``n_updates``: updates processed (accepted + rejected by the
     gate; drives the warm-up); ``n_rejected``: rejections for any reason;
-    ``n_consecutive_rejected``: rejections since the last accepted update. Arrays are copied and made
-    read-only on construction.
+    ``n_consecutive_rejected``: rejections since the last accepted update; ``step_detector``: the
+    :class:`~hil.estimation.gating.StepDetector` state (its ``to_dict``; None without one). Arrays are
+    copied and made read-only on construction.
     """
 
     t_s: float
@@ -158,6 +161,7 @@ class FilterState:
     n_updates: int = 0
     n_rejected: int = 0
     n_consecutive_rejected: int = 0
+    step_detector: dict[str, Any] | None = None
 
     def __post_init__(self) -> None:
         x = np.array(self.x, dtype=float).reshape(-1)
@@ -178,8 +182,11 @@ class FilterState:
 
     def to_dict(self) -> dict[str, Any]:
         """Dict of plain floats/lists/ints (JSON/msgpack-safe; floats round-trip exactly)."""
-        return {"t_s": self.t_s, "x": self.x.tolist(), "P": self.P.tolist(), "n_updates": self.n_updates,
-                "n_rejected": self.n_rejected, "n_consecutive_rejected": self.n_consecutive_rejected}
+        d = {"t_s": self.t_s, "x": self.x.tolist(), "P": self.P.tolist(), "n_updates": self.n_updates,
+             "n_rejected": self.n_rejected, "n_consecutive_rejected": self.n_consecutive_rejected}
+        if self.step_detector is not None:
+            d["step_detector"] = self.step_detector
+        return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> FilterState:
@@ -192,7 +199,8 @@ class FilterState:
             raise DataError(f"filter state: missing keys {missing}")
         return cls(t_s=float(d["t_s"]), x=np.asarray(d["x"], dtype=float), P=np.asarray(d["P"], dtype=float),
                    n_updates=int(d.get("n_updates", 0)), n_rejected=int(d.get("n_rejected", 0)),
-                   n_consecutive_rejected=int(d.get("n_consecutive_rejected", 0)))
+                   n_consecutive_rejected=int(d.get("n_consecutive_rejected", 0)),
+                   step_detector=d.get("step_detector"))
 
 
 @dataclass(frozen=True, slots=True)
@@ -289,6 +297,8 @@ class _GatedFilter:
         self.state_constraint = state_constraint
         #: Consider states (a slice of x, or None): a Schmidt filter's zero-gain rows, see _finish_update.
         self.consider: slice | None = None
+        #: Persistent-step detector (hil.estimation.gating.StepDetector) or None; see _finish_update.
+        self.step_detector: StepDetector | None = None
         self._steps: list[PredictRecord] = []
         self._t = 0.0
         self._x: FloatArray = np.zeros(0)
@@ -303,7 +313,8 @@ class _GatedFilter:
     @property
     def state(self) -> FilterState:
         """A snapshot of the current state (copies; resume with ``set_state`` or a new filter)."""
-        return FilterState(self._t, self._x, self._P, self._n_updates, self._n_rejected, self._n_consec)
+        return FilterState(self._t, self._x, self._P, self._n_updates, self._n_rejected, self._n_consec,
+                           None if self.step_detector is None else self.step_detector.to_dict())
 
     def set_state(self, state: FilterState) -> RepairRecord | None:
         """Replace the state (e.g. resume). Returns the repair record if P had to be repaired."""
@@ -315,6 +326,8 @@ class _GatedFilter:
         self._n_updates = int(state.n_updates)
         self._n_rejected = int(state.n_rejected)
         self._n_consec = int(state.n_consecutive_rejected)
+        if self.step_detector is not None:
+            self.step_detector.load(state.step_detector)
         self._on_new_state()
         return rep
 
@@ -491,11 +504,17 @@ class _GatedFilter:
             else:
                 nis_nom = nis
         dec = self._gate.decide(nis, m, self._n_updates)
+        warm = self._n_updates >= self._gate.config.warmup_updates
         self._n_updates += 1
-        if not dec.accepted:
+        reason = dec.reason
+        if dec.accepted and self.step_detector is not None and warm:
+            z = nu / math.sqrt(s) if cho is None else np.linalg.solve(cho, nu)  # whitened: L⁻¹ν
+            if self.step_detector.observe(z):
+                reason = REASON_STEP
+        if reason != dec.reason or not dec.accepted:
             self._n_rejected += 1
             self._n_consec += 1
-            return UpdateResult(self._t, False, dec.reason, nis, dec.threshold, m, nu, y_pred, S, S_nom,
+            return UpdateResult(self._t, False, reason, nis, dec.threshold, m, nu, y_pred, S, S_nom,
                                 nis_nom, None, (), label)
         self._n_consec = 0
         # K = P_xy S⁻¹ (eq. 16) by a solve: S Kᵀ = P_xyᵀ.
