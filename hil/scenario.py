@@ -563,6 +563,12 @@ class FilterSpec:
     ``consider_field_start_h``       0.0            switch them on this long after the start, h, and
                                                     not before acquisition ends; until then their σ
                                                     is 1e-6 nT (no effect), [0, 1e4]
+    ``estimate_external_field``      false          ring-current state e (nT): external axial dipole +
+                                                    induced part (hil.geomag.external), Gauss–Markov
+    ``external_field_sigma_nT``      20.0           its stationary 1σ and P0 1σ, nT, (0, 1e4]
+    ``external_field_tau_h``         6.0            its correlation time, h, (0, 1e4]
+    ``external_field_induction``     0.27           induced/external ratio Q (Langel & Estes 1985),
+                                                    [0, 2]
     ``step_window``                  0              persistent-step detector (hil.estimation.gating):
                                                     window N of whitened innovations; 0 = off,
                                                     [0, 10000]; never armed during acquisition
@@ -610,6 +616,10 @@ class FilterSpec:
     consider_field_degree: int = 0
     consider_field_sigma_nT: float = 3.0
     consider_field_start_h: float = 0.0
+    estimate_external_field: bool = False
+    external_field_sigma_nT: float = 20.0
+    external_field_tau_h: float = 6.0
+    external_field_induction: float = 0.27
     step_window: int = 0
     step_threshold_sigma: float = 4.5
     step_release_sigma: float = 2.0
@@ -624,6 +634,10 @@ class FilterSpec:
         c.integer("consider_field_degree", lo=0, hi=2)
         c.number("consider_field_sigma_nT", lo=0.0, hi=1e4, lo_open=True)
         c.number("consider_field_start_h", lo=0.0, hi=1e4)
+        c.boolean("estimate_external_field")
+        c.number("external_field_sigma_nT", lo=0.0, hi=1e4, lo_open=True)
+        c.number("external_field_tau_h", lo=0.0, hi=1e4, lo_open=True)
+        c.number("external_field_induction", lo=0.0, hi=2.0)
         c.integer("step_window", lo=0, hi=10000)
         thr = c.number("step_threshold_sigma", lo=0.0, hi=100.0, lo_open=True)
         rel = c.number("step_release_sigma", lo=0.0, hi=100.0)
@@ -714,14 +728,19 @@ class FilterSpec:
         return {0: 0, 1: 3, 2: 8}[int(self.consider_field_degree)]
 
     @property
+    def n_external(self) -> int:
+        """Number of ring-current states: 0 or 1."""
+        return int(bool(self.estimate_external_field))
+
+    @property
     def state_dim(self) -> int:
-        """n = 6 (r, v) + 1 (B*, Cases D–E) + n_bias + n_consider."""
-        return 6 + int(self.has_bstar) + self.n_bias + self.n_consider
+        """n = 6 (r, v) + 1 (B*, Cases D–E) + n_bias + n_external + n_consider."""
+        return 6 + int(self.has_bstar) + self.n_bias + self.n_external + self.n_consider
 
     @property
     def process_noise_dim(self) -> int:
-        """q = 3 (accelerations) + 1 (B*, Cases D–E) + n_bias."""
-        return 3 + int(self.has_bstar) + self.n_bias
+        """q = 3 (accelerations) + 1 (B*, Cases D–E) + n_bias + n_external."""
+        return 3 + int(self.has_bstar) + self.n_bias + self.n_external
 
     @property
     def augmented_dim(self) -> int:

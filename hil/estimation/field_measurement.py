@@ -39,6 +39,11 @@ field, ``B_k`` the field of a unit coefficient
 ``û · C B_k`` (scalar).  The filter never updates c (zero gain); it only carries its covariance with the
 orbit.
 
+Ring current (:mod:`hil.geomag.external`, ``estimate_external_field``): with the state e (nT) every
+model adds ``e · E(M r)`` to the field, E the field of a unit external axial dipole plus its induced
+part along the filter model's dipole axis: ``∂u/∂e = C E``, and ``∂u/∂r`` gains ``e C (∂E/∂r) M``
+(analytic).
+
 Measurement noise: ``R = σ² I_m`` (``sigma_nT`` per component; for the scalar models the magnitude
 of a vector with isotropic per-axis noise σ has, to first order, noise σ as well).
 """
@@ -55,6 +60,7 @@ from numpy.typing import ArrayLike, NDArray
 from hil.errors import ConfigError, DataError, EstimationError
 from hil.estimation.orbit_process import EnvironmentCache
 from hil.estimation.state_layout import StateLayout
+from hil.geomag.external import DEFAULT_INDUCTION_RATIO, ring_current_basis_itrf, ring_current_gradient_itrf
 from hil.geomag.igrf import (
     IGRFModel,
     field_at_point,
@@ -205,7 +211,8 @@ class FieldMeasurementModel:
 
     def __init__(self, igrf: IGRFModel, env: Environment | EnvironmentCache, layout: StateLayout,
                  sigma_nT: float, epoch: Time | None = None,
-                 q_body_from_j2000: ArrayLike | None = None) -> None:
+                 q_body_from_j2000: ArrayLike | None = None, external_axis_itrf: ArrayLike | None = None,
+                 external_induction: float = DEFAULT_INDUCTION_RATIO) -> None:
         if not (sigma_nT > 0.0 and math.isfinite(sigma_nT)):
             raise ConfigError(f"measurement noise must be positive, got {sigma_nT!r}",
                               key="filter.measurement_noise_nT")
@@ -225,6 +232,17 @@ class FieldMeasurementModel:
             raise ConfigError(f"{type(self).__name__} needs bias states (estimate_bias = x or xyz)",
                               key="filter.estimate_bias")
         self._consider_degree = {0: 0, 3: 1, 8: 2}[layout.n_consider]
+        self._ext_axis: FloatArray | None = None
+        self._ext_q = float(external_induction)
+        if layout.n_external:
+            if external_axis_itrf is None:
+                raise ConfigError("the ring-current state needs the dipole axis (external_axis_itrf)",
+                                  key="filter.estimate_external_field")
+            ax = np.asarray(external_axis_itrf, dtype=np.float64).reshape(3)
+            self._ext_axis = ax / float(np.linalg.norm(ax))
+            if not (0.0 <= self._ext_q <= 2.0):
+                raise ConfigError(f"induction ratio must be in [0, 2], got {external_induction!r}",
+                                  key="filter.external_field_induction")
 
     # ----------------------------------------------------------------- attitude
     @staticmethod
@@ -288,10 +306,15 @@ class FieldMeasurementModel:
         M, cb = self.prepared_field(t_s)
         C = self._c_matrix(M)
         r = np.ascontiguousarray(x2[:, self.layout.r])
-        if self._consider_degree:
+        if self._consider_degree or self._ext_axis is not None:
             u = _predict_batch(r, M, C, self._bias3(x2), cb, self.igrf.nmax, True)  # u = C B + b (N, 3)
-            basis = unit_coefficient_fields_itrf_nT(r @ M.T, self._consider_degree)  # (N, K, 3) ITRF
-            u = u + np.einsum("nk,nki->ni", x2[:, self.layout.consider], basis) @ C.T
+            r_itrf = r @ M.T
+            if self._consider_degree:
+                basis = unit_coefficient_fields_itrf_nT(r_itrf, self._consider_degree)  # (N, K, 3) ITRF
+                u = u + np.einsum("nk,nki->ni", x2[:, self.layout.consider], basis) @ C.T
+            if self._ext_axis is not None:
+                e = ring_current_basis_itrf(r_itrf, self._ext_axis, self._ext_q)  # (N, 3) ITRF per nT
+                u = u + (x2[:, self.layout.external] * e) @ C.T
             y = u if self._vector else np.sqrt(np.einsum("ni,ni->n", u, u)).reshape(-1, 1)
         else:
             y = _predict_batch(r, M, C, self._bias3(x2), cb, self.igrf.nmax, self._vector)
@@ -320,6 +343,11 @@ class FieldMeasurementModel:
             c = xa[lay.consider]
             u = u + c @ basis_c
             dudr = dudr + C @ _consider_gradient(r_itrf, c, self._consider_degree) @ M
+        if self._ext_axis is not None:  # u gains e C E; ∂u/∂r gains e C (∂E/∂r) M
+            qe = float(xa[lay.external][0])
+            e_c = C @ ring_current_basis_itrf(r_itrf, self._ext_axis, self._ext_q)
+            u = u + qe * e_c
+            dudr = dudr + qe * (C @ ring_current_gradient_itrf(r_itrf, self._ext_axis, self._ext_q) @ M)
         H = np.zeros((self.m, lay.n))
         nb = lay.n_bias
         if self._vector:
@@ -328,6 +356,8 @@ class FieldMeasurementModel:
                 H[:nb, lay.bias] = np.eye(nb)
             if self._consider_degree:
                 H[:, lay.consider] = basis_c.T
+            if self._ext_axis is not None:
+                H[:, lay.external] = e_c.reshape(3, 1)
             return u, H
         norm = float(np.linalg.norm(u))
         uh = u / norm
@@ -336,6 +366,8 @@ class FieldMeasurementModel:
             H[0, lay.bias] = uh[:nb]
         if self._consider_degree:
             H[0, lay.consider] = basis_c @ uh
+        if self._ext_axis is not None:
+            H[0, lay.external] = float(uh @ e_c)
         return np.array([norm]), H
 
 

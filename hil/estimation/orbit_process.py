@@ -6,6 +6,7 @@ Dynamics (J2000, state and noise layout of :mod:`hil.estimation.state_layout`)::
     v̇ = a_geo(n×m, JGM3) + a_drag(HP, B*) [+ a_SRP + a_sun/moon, Case A] + w_acc        (eq. 2)
     Ḃ* = w_bstar                                                                    (eq. 3)
     b₁ = b₀ + w_bias                                                        (bias random walk)
+    e₁ = φ e₀ + √(1 − φ²) w_ext,  φ = exp(−Δt/τ)          (ring current, first-order Gauss–Markov)
 
 evaluated by one fused numba kernel per call for *all* sigma points (N = 2L + 1): classical RK4 in
 ``ceil(|t₁ − t₀| / step_s)`` equal sub-steps (the rule of :func:`hil.physics.integrators.rk4_propagate`).
@@ -24,9 +25,12 @@ Noise model — the discrete interpretation (one draw per prediction ``t₀ → 
 * ``w_bstar`` (m²/(kg·s)) is a **constant B* rate** over the interval: B*(τ) = B*₀ + w_bstar (τ − t₀),
   B*₁ = B*₀ + w_bstar Δt, variance σ_Ḃ*² Δt² per interval (paper: σ_w4 = 0.04 m²/kg per orbital period,
   ≈ 1e-5 m²/(kg·s));
-* ``w_bias`` (nT, body frame) is the **bias increment per prediction**, variance σ_bias² (paper: 0.1 nT).
+* ``w_bias`` (nT, body frame) is the **bias increment per prediction**, variance σ_bias² (paper: 0.1 nT);
+* ``w_ext`` (nT) drives the ring-current amplitude e (:mod:`hil.geomag.external`), variance σ_e²: the
+  exact discretisation of a first-order Gauss–Markov process of stationary σ_e and correlation time τ
+  (``external_sigma_nT``, ``external_tau_s``), so e stays N(0, σ_e²) over any sampling.
 
-:meth:`OrbitProcessModel.process_noise_cov` is therefore ``diag(σ_acc² I₃, σ_Ḃ*², σ_bias² I)``
+:meth:`OrbitProcessModel.process_noise_cov` is therefore ``diag(σ_acc² I₃, σ_Ḃ*², σ_bias² I, σ_e²)``
 independent of Δt, and the EKF's ``Γ Q Γᵀ`` uses the Γ = ∂x₁/∂w of *this* w, so UKF and EKF share one
 tuning.  (A gap in the data gives one draw for the whole gap: the acceleration noise then acts over
 the longer Δt, the bias walk gets a single increment.)
@@ -642,7 +646,8 @@ class OrbitProcessModel:
 
     def __init__(self, force: ForceModel, env: Environment | EnvironmentCache, layout: StateLayout, *,
                  step_s: float = DEFAULT_STEP_S, sigma_acc_m_s2: float = 1e-5, sigma_bstar_rate: float = 1e-5,
-                 sigma_bias_nT: float = 0.1, bstar_bounds: tuple[float, float] = (0.0, 1.0)) -> None:
+                 sigma_bias_nT: float = 0.1, bstar_bounds: tuple[float, float] = (0.0, 1.0),
+                 external_sigma_nT: float = 20.0, external_tau_s: float = 6.0 * 3600.0) -> None:
         if not (step_s > 0.0 and math.isfinite(step_s)):
             raise ConfigError(f"integrator step must be positive and finite, got {step_s!r}",
                               key="filter.integrator_step_s")
@@ -661,9 +666,14 @@ class OrbitProcessModel:
             raise ConfigError(f"bstar_bounds must satisfy lo < hi, got {bstar_bounds!r}",
                               key="filter.bstar_bounds")
         for name, val in (("sigma_acc_m_s2", sigma_acc_m_s2), ("sigma_bstar_rate", sigma_bstar_rate),
-                          ("sigma_bias_nT", sigma_bias_nT)):
+                          ("sigma_bias_nT", sigma_bias_nT), ("external_sigma_nT", external_sigma_nT)):
             if not (val >= 0.0 and math.isfinite(val)):
                 raise ConfigError(f"{name} must be ≥ 0 and finite, got {val!r}")
+        if not (external_tau_s > 0.0 and math.isfinite(external_tau_s)):
+            raise ConfigError(f"external_tau_s must be positive and finite, got {external_tau_s!r}",
+                              key="filter.external_field_tau_h")
+        self.external_sigma_nT = float(external_sigma_nT)
+        self.external_tau_s = float(external_tau_s)
         self.force = force
         self.env_cache = env if isinstance(env, EnvironmentCache) else EnvironmentCache(env)
         self.layout = layout
@@ -706,7 +716,8 @@ class OrbitProcessModel:
         self._nd = 6 + int(layout.has_bstar)
         q = np.concatenate([np.full(3, self.sigma_acc_m_s2**2),
                             np.full(int(layout.has_bstar), self.sigma_bstar_rate**2),
-                            np.full(layout.n_bias, self.sigma_bias_nT**2)])
+                            np.full(layout.n_bias, self.sigma_bias_nT**2),
+                            np.full(layout.n_external, self.external_sigma_nT**2)])
         self._Q = np.diag(q)
         self._Q.setflags(write=False)
 
@@ -735,7 +746,7 @@ class OrbitProcessModel:
 
     # ------------------------------------------------------------------ contract
     def process_noise_cov(self, t0_s: float, t1_s: float) -> FloatArray:
-        """``Q = diag(σ_acc² I₃, σ_Ḃ*², σ_bias² I)`` (q, q) of the w of :meth:`propagate` (any interval).
+        """``Q = diag(σ_acc² I₃, σ_Ḃ*², σ_bias² I, σ_e²)`` (q, q) of the w of :meth:`propagate` (any Δt).
 
         See the module docstring for the discrete meaning of each w.  Read-only; the same array every
         call (the UKF caches its square root on it).
@@ -763,9 +774,17 @@ class OrbitProcessModel:
         out = _rk4_batch(xa, wa, self._nd, lay.has_bstar, lay.bias_start, lay.n_bias,
                          lay.w_bstar if lay.w_bstar is not None else 0, lay.w_bias_start, nsub, h,
                          *self._kernel_args(se))
+        if lay.n_external:  # ring current: e₁ = φ e₀ + √(1 − φ²) w_ext (exact Gauss–Markov step)
+            phi, gam = self.external_transition(t0_s, t1_s)
+            out[:, lay.external] = phi * xa[:, lay.external] + gam * wa[:, lay.w_external]
         if lay.n_consider:  # consider parameters are constants: carried through unchanged
             out[:, lay.consider] = xa[:, lay.consider]
         return out[0] if single else out
+
+    def external_transition(self, t0_s: float, t1_s: float) -> tuple[float, float]:
+        """``(φ, √(1 − φ²))`` of the ring-current state over ``t0_s → t1_s``, φ = exp(−|Δt|/τ)."""
+        phi = math.exp(-abs(float(t1_s) - float(t0_s)) / self.external_tau_s)
+        return phi, math.sqrt(max(1.0 - phi * phi, 0.0))
 
     def propagate_with_stm(self, x: ArrayLike, t0_s: float, t1_s: float
                            ) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -788,6 +807,11 @@ class OrbitProcessModel:
         Gamma = np.zeros((lay.n, lay.q))
         Gamma[:nd, :qd] = z[:, nd:]
         Gamma[lay.bias, lay.w_bias] = np.eye(lay.n_bias)
+        if lay.n_external:
+            phi, gam = self.external_transition(t0_s, t1_s)
+            x1[lay.external] = phi * xa[lay.external]
+            Phi[lay.external, lay.external] = phi
+            Gamma[lay.external, lay.w_external] = gam
         return x1, Phi, Gamma
 
     # ------------------------------------------------------------------ diagnostics / tests

@@ -26,6 +26,10 @@ Choices made here (each documented where it is made):
   inf`` disables the gate.  ``step_window`` > 0 adds a
   :class:`~hil.estimation.gating.StepDetector` (``step_threshold_sigma``, ``step_release_sigma``,
   ``step_max_hold``) behind it; the pipeline arms it only outside acquisition.
+* **Ring current** (``estimate_external_field``) — one state e (nT), mean 0, P₀ = σ_e²
+  (``external_field_sigma_nT``), Gauss–Markov with τ = ``external_field_tau_h``; its field is the
+  external axial dipole plus the induced part Q = ``external_field_induction`` along the dipole axis of
+  the filter's own field model at the epoch (:mod:`hil.geomag.external`).
 * **Consider parameters** (``consider_field_degree`` 1 or 2) — corrections to the filter field's
   degree-1(–2) Gauss coefficients, appended to the state with mean 0 and P₀ = σ_c² I
   (``consider_field_sigma_nT``; σ = 1e-6 nT until the pipeline switches them on after
@@ -62,6 +66,7 @@ from hil.estimation.gating import GateConfig, StepConfig, StepDetector
 from hil.estimation.orbit_process import EnvironmentCache, OrbitProcessModel
 from hil.estimation.state_layout import StateLayout
 from hil.estimation.ukf import FilterState, UnscentedKalmanFilter
+from hil.geomag.external import dipole_axis_itrf
 from hil.geomag.igrf import IGRFModel
 from hil.geomag.shc import load_generation
 from hil.physics.forces import Environment, ForceModel, paper_case
@@ -175,17 +180,23 @@ def build_filter(scenario: Scenario, *, field_nmax: int | None = None) -> Filter
                        order=f.resolved_gravity_order)
     if force.fixed_bstar_m2_kg is not None:
         force = replace(force, fixed_bstar_m2_kg=f.case_a_bstar_m2_kg)
-    layout = StateLayout.for_filter(f.dynamics, f.estimate_bias, f.consider_field_degree)
+    layout = StateLayout.for_filter(f.dynamics, f.estimate_bias, f.consider_field_degree,
+                                    f.estimate_external_field)
     process = OrbitProcessModel(force, cache, layout, step_s=f.integrator_step_s,
                                 sigma_acc_m_s2=f.process_noise_acc_m_s2,
                                 sigma_bstar_rate=f.process_noise_bstar, sigma_bias_nT=f.process_noise_bias_nT,
-                                bstar_bounds=f.bstar_bounds)
+                                bstar_bounds=f.bstar_bounds, external_sigma_nT=f.external_field_sigma_nT,
+                                external_tau_s=f.external_field_tau_h * 3600.0)
     nmax = load_generation(f.field_model).nmax if field_nmax is None else field_nmax
     igrf = IGRFModel(f.field_model, nmax=nmax)
     kind = f.resolved_measurement
     meas_cls: type[FieldMeasurementModel] = {"scalar": ScalarFieldModel, "scalar_bias": ScalarBiasFieldModel,
                                              "vector": VectorFieldModel}[kind]
-    measurement = meas_cls(igrf, cache, layout, f.measurement_noise_nT, epoch=epoch)
+    axis = None
+    if layout.n_external:  # the filter's own model's dipole axis at the epoch (hil.geomag.external)
+        axis = dipole_axis_itrf(*igrf.coefficients(float(np.asarray(epoch.decimal_year_utc))))
+    measurement = meas_cls(igrf, cache, layout, f.measurement_noise_nT, epoch=epoch, external_axis_itrf=axis,
+                           external_induction=f.external_field_induction)
     o = scenario.orbit
     r0, v0 = kepler_to_cartesian(o.semi_major_axis_m, o.eccentricity_value, math.radians(o.inclination_deg),
                                  math.radians(o.raan_deg), math.radians(o.arg_perigee_deg),
@@ -198,6 +209,7 @@ def build_filter(scenario: Scenario, *, field_nmax: int | None = None) -> Filter
     var = np.concatenate([np.full(3, (f.sigma_position_km * 1e3) ** 2), np.full(3, f.sigma_velocity_m_s**2),
                           np.full(int(layout.has_bstar), f.sigma_bstar**2),
                           np.full(layout.n_bias, f.sigma_bias_nT**2),
+                          np.full(layout.n_external, f.external_field_sigma_nT**2),
                           np.full(layout.n_consider, consider_initial_sigma_nT(f) ** 2)])
     P0 = np.diag(var)
     gate = (GateConfig(enabled=False, warmup_updates=f.gate_warmup_updates) if math.isinf(f.gate_nis)

@@ -6,6 +6,7 @@ State (paper eqs. 1–3, Table 1; bias states of §III.C)::
           v (3)  m/s,    J2000 velocity
           B*     m²/kg,  inverse ballistic coefficient C_D·A/m        (Cases D, E only)
           b (n_bias) nT, magnetometer bias, BODY frame: n_bias = 1 → b_x, 3 → (b_x, b_y, b_z)
+          e (n_external) nT, ring-current amplitude q (external axial dipole, hil.geomag.external)
           c (n_consider) nT, consider parameters: corrections to the filter field's Gauss coefficients
                          of degree 1 (g10 g11 h11) or 1–2 (+ g20 g21 h21 g22 h22); never updated ]
 
@@ -18,10 +19,13 @@ Process noise (the augmented part of the UKF's sigma points, the ``w`` of the EK
 
     w = [ w_acc (3)        m/s²,        constant acceleration over the prediction interval
           w_bstar          m²/(kg·s),   B* rate:  B*₁ = B*₀ + w_bstar (t₁ − t₀)   (Cases D, E only)
-          w_bias (n_bias)  nT,          bias increment per prediction:  b₁ = b₀ + w_bias ]
+          w_bias (n_bias)  nT,          bias increment per prediction:  b₁ = b₀ + w_bias
+          w_ext (n_external) nT,        ring-current innovation, first-order Gauss–Markov:
+                                        e₁ = φ e₀ + √(1 − φ²) w_ext, φ = exp(−Δt/τ), var w_ext = σ_e² ]
 
-so ``n = 6 + [B*] + n_bias + n_consider``, ``q = 3 + [B*] + n_bias`` and the paper's augmented dimension
-``L = n + q``: 9 (Cases A–C), 11 (D–E), 13 (E with one bias); E with three biases gives 17.
+so ``n = 6 + [B*] + n_bias + n_external + n_consider``, ``q = 3 + [B*] + n_bias + n_external`` and the
+paper's augmented dimension ``L = n + q``: 9 (Cases A–C), 11 (D–E), 13 (E with one bias); E with three
+biases gives 17.
 
     >>> lay = StateLayout(has_bstar=True, n_bias=1)
     >>> lay.n, lay.q, lay.L, lay.state_labels
@@ -54,6 +58,7 @@ class StateLayout:
     has_bstar: bool
     n_bias: int = 0
     n_consider: int = 0
+    n_external: int = 0
 
     def __post_init__(self) -> None:
         if self.n_bias not in (0, 1, 3):
@@ -61,6 +66,9 @@ class StateLayout:
         if self.n_consider not in (0, 3, 8):
             raise ConfigError(f"n_consider must be 0, 3 or 8, got {self.n_consider!r}",
                               key="filter.consider_field_degree")
+        if self.n_external not in (0, 1):
+            raise ConfigError(f"n_external must be 0 or 1, got {self.n_external!r}",
+                              key="filter.estimate_external_field")
         object.__setattr__(self, "has_bstar", bool(self.has_bstar))
 
     # ------------------------------------------------------------------ state
@@ -95,9 +103,19 @@ class StateLayout:
         return slice(self.bias_start, self.bias_start + self.n_bias)
 
     @property
-    def consider_start(self) -> int:
-        """Index of the first consider parameter (after the biases)."""
+    def external_start(self) -> int:
+        """Index of the ring-current state (after the biases; equals ``consider_start`` without it)."""
         return 6 + int(self.has_bstar) + self.n_bias
+
+    @property
+    def external(self) -> slice:
+        """Ring-current amplitude q, nT (empty slice when ``n_external`` = 0)."""
+        return slice(self.external_start, self.external_start + self.n_external)
+
+    @property
+    def consider_start(self) -> int:
+        """Index of the first consider parameter (after the biases and the ring-current state)."""
+        return 6 + int(self.has_bstar) + self.n_bias + self.n_external
 
     @property
     def consider(self) -> slice:
@@ -107,7 +125,7 @@ class StateLayout:
     @property
     def n(self) -> int:
         """State dimension n (consider parameters included)."""
-        return 6 + int(self.has_bstar) + self.n_bias + self.n_consider
+        return 6 + int(self.has_bstar) + self.n_bias + self.n_external + self.n_consider
 
     # ------------------------------------------------------------------ noise
     @property
@@ -131,9 +149,15 @@ class StateLayout:
         return slice(self.w_bias_start, self.w_bias_start + self.n_bias)
 
     @property
+    def w_external(self) -> slice:
+        """Ring-current innovation (unit-σ_e white), nT (empty when ``n_external`` = 0)."""
+        start = self.w_bias_start + self.n_bias
+        return slice(start, start + self.n_external)
+
+    @property
     def q(self) -> int:
         """Process-noise dimension q."""
-        return 3 + int(self.has_bstar) + self.n_bias
+        return 3 + int(self.has_bstar) + self.n_bias + self.n_external
 
     @property
     def L(self) -> int:
@@ -148,6 +172,7 @@ class StateLayout:
         if self.has_bstar:
             labels.append("bstar_m2_kg")
         labels += [f"bias_{a}_nT" for a in _AXES[: self.n_bias]]
+        labels += ["ring_current_q_nT"] * self.n_external
         labels += [f"consider_d{c}_nT" for c in _CONSIDER[: self.n_consider]]
         return tuple(labels)
 
@@ -158,12 +183,14 @@ class StateLayout:
         if self.has_bstar:
             labels.append("w_bstar_m2_kg_s")
         labels += [f"w_bias_{a}_nT" for a in _AXES[: self.n_bias]]
+        labels += ["w_ring_current_nT"] * self.n_external
         return tuple(labels)
 
     @classmethod
-    def for_filter(cls, dynamics: str, estimate_bias: str, consider_field_degree: int = 0) -> StateLayout:
+    def for_filter(cls, dynamics: str, estimate_bias: str, consider_field_degree: int = 0,
+                   estimate_external_field: bool = False) -> StateLayout:
         """The layout of a scenario's ``[filter]``: B* for Cases D, E; ``estimate_bias`` none | x | xyz;
-        ``consider_field_degree`` 0 (none), 1 (3 parameters) or 2 (8)."""
+        ``consider_field_degree`` 0 (none), 1 (3 parameters) or 2 (8); the ring-current state."""
         nb = {"none": 0, "x": 1, "xyz": 3}.get(estimate_bias)
         if nb is None:
             raise ConfigError(f"estimate_bias = {estimate_bias!r}: allowed none, x, xyz",
@@ -172,4 +199,5 @@ class StateLayout:
         if nc is None:
             raise ConfigError(f"consider_field_degree = {consider_field_degree!r}: allowed 0, 1, 2",
                               key="filter.consider_field_degree")
-        return cls(has_bstar=dynamics.upper() in ("D", "E"), n_bias=nb, n_consider=nc)
+        return cls(has_bstar=dynamics.upper() in ("D", "E"), n_bias=nb, n_consider=nc,
+                   n_external=int(bool(estimate_external_field)))
