@@ -484,7 +484,8 @@ def summary_lines(r: DemoResult) -> list[str]:
                          f"(lost {r.frames_sent - int(c.get('frames', 0))})"),
            row("samples", f"{c.get('samples_decoded', 0)} decoded, {c.get('samples_processed', 0)} processed "
                           f"of {r.samples_expected}; updates accepted {c.get('updates_accepted', 0)}, "
-                          f"gated {sum(gate.values()) if gate else 0}"),
+                          f"gated {sum(gate.values()) if gate else 0}"
+                          + (f" ({', '.join(f'{k} {v}' for k, v in sorted(gate.items()))})" if gate else "")),
            row("input rejects", ", ".join(f"{k} {v}" for k, v in sorted(rej.items())) if rej else "none"),
            row("states over zenoh", f"{r.states_over_zenoh} (sequence gaps {r.zenoh_seq_gaps})")]
     if rv:
