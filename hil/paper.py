@@ -195,11 +195,11 @@ class PaperRow:
         return SCENARIO_DIR / self.scenario
 
 
-#: The paper's own P0 and σ_w for Tables 2 and 4 (§III.A, §III.C) and Table 3 (§III.B), where the scenario
-#: files use P0 = 100 km / 100 m/s and σ_w = the RMS of the unmodelled gravity (see their headers).
+#: The paper's own P0, σ_w and κ for Tables 2 and 4 (§III.A, §III.C) and Table 3 (§III.B), where the scenario
+#: files use P0 = 100 km / 100 m/s, σ_w = the RMS of the unmodelled gravity and κ = 0 (see their headers).
 LITERAL_T2_T4: tuple[tuple[str, Any], ...] = (("sigma_position_km", 30.0), ("sigma_velocity_m_s", 30.0),
-                                              ("process_noise_acc_m_s2", 1e-5))
-LITERAL_T3: tuple[tuple[str, Any], ...] = (("process_noise_acc_m_s2", 1e-5),)
+                                              ("process_noise_acc_m_s2", 1e-5), ("kappa", "3-L"))
+LITERAL_T3: tuple[tuple[str, Any], ...] = (("process_noise_acc_m_s2", 1e-5), ("kappa", "3-L"))
 
 
 def _t2(alt: int, avg: float, mx: float) -> PaperRow:

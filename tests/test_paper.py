@@ -75,7 +75,8 @@ def test_row_table_covers_every_spec6_row_with_its_numbers() -> None:
     assert _row("table4-bias50-noest").ref == "table4-bias50-est"
 
 
-def _common(sc: Scenario, *, dt_s: float = 30.0, noise: float = 20.0, L: int = 11) -> None:
+def _common(sc: Scenario, *, dt_s: float = 30.0, noise: float = 20.0, L: int = 11,
+            kappa: float | str = 0.0) -> None:
     f = sc.filter
     assert sc.epoch_utc == "2000-01-01T12:00:00Z" and sc.duration_h == 48.0
     assert sc.sample_interval_s == dt_s
@@ -83,7 +84,7 @@ def _common(sc: Scenario, *, dt_s: float = 30.0, noise: float = 20.0, L: int = 1
     assert (sc.spacecraft.cd, sc.spacecraft.area_to_mass_m2_kg, sc.spacecraft.cr) == (2.0, 0.02, 1.0)
     assert sc.sensor.noise_nT == noise and f.measurement_noise_nT == noise
     assert f.dynamics == "E" and f.L == L
-    assert (f.alpha, f.beta, f.kappa) == (1.0, 2.0, "3-L")
+    assert (f.alpha, f.beta, f.kappa) == (1.0, 2.0, kappa)  # Tables 2–4: 0 (headers); Table 5: the paper's
     assert sc.orbit.eccentricity_value == 0.0
     assert (sc.orbit.raan_deg, sc.orbit.arg_perigee_deg, sc.orbit.true_anomaly_deg) == (0.0, 0.0, 0.0)
     assert f.initial_velocity_error_m_s == (0.0, 0.0, 0.0)
@@ -113,7 +114,7 @@ def test_table2_scenarios_match_the_paper() -> None:
         assert f.estimate_bias == "none"
         lf = _literal(f"table2-{alt}km").filter
         assert (lf.sigma_position_km, lf.sigma_velocity_m_s, lf.process_noise_acc_m_s2) == (30.0, 30.0, 1e-5)
-        assert lf.initial_position_error_km == f.initial_position_error_km
+        assert lf.kappa == "3-L" and lf.initial_position_error_km == f.initial_position_error_km
 
 
 def test_table3_scenarios_match_the_paper() -> None:
@@ -127,7 +128,7 @@ def test_table3_scenarios_match_the_paper() -> None:
         assert (f.sigma_position_km, f.sigma_velocity_m_s) == (100.0, 100.0)
         lf = _literal(f"table3-i{inc}").filter
         assert (lf.sigma_position_km, lf.sigma_velocity_m_s) == (100.0, 100.0)
-        assert lf.process_noise_acc_m_s2 == 1e-5
+        assert lf.process_noise_acc_m_s2 == 1e-5 and lf.kappa == "3-L"
 
 
 def test_table4_scenarios_match_the_paper() -> None:
@@ -150,6 +151,7 @@ def test_table4_scenarios_match_the_paper() -> None:
         assert (f.sigma_position_km, f.sigma_velocity_m_s) == (100.0, 100.0)
         lf = _literal(rid).filter
         assert (lf.sigma_position_km, lf.sigma_velocity_m_s, lf.process_noise_acc_m_s2) == (30.0, 30.0, 1e-5)
+        assert lf.kappa == "3-L"
 
 
 def test_table5_scenarios_match_the_paper() -> None:
@@ -158,7 +160,7 @@ def test_table5_scenarios_match_the_paper() -> None:
         for tag, dt, inc in (("10s", 10.0, 98.3), ("20s", 20.0, 98.3), ("40s", 40.0, 98.3),
                              ("40s-equatorial", 40.0, 0.0)):
             sc = _sc(f"table5-{ft}-{tag}")
-            _common(sc, dt_s=dt)
+            _common(sc, dt_s=dt, kappa="3-L")  # Table 5: the paper's tuning unchanged
             f = sc.filter
             assert f.type == ft == _row(f"table5-{ft}-{tag}").filter_type
             assert sc.orbit.perigee_altitude_km == 600.0 and sc.orbit.inclination_deg == inc
@@ -192,7 +194,7 @@ def test_overrides_and_shared_recordings() -> None:
 
 def test_literal_tuning_runs_ride_on_the_row_recording() -> None:
     """Rows with ``literal`` overrides get one extra run per seed (paper regime only) on the same recording,
-    with the paper's P0 and σ_w and nothing else changed; ``literal=False`` drops them."""
+    with the paper's P0, σ_w and κ and nothing else changed; ``literal=False`` drops them."""
     row = _row("table2-600km")
     jobs = paper.plan_jobs([row], [1, 2], ["paper", "realistic"], "/nonexistent", fig_cases=False,
                            smoother=False)
@@ -207,7 +209,7 @@ def test_literal_tuning_runs_ride_on_the_row_recording() -> None:
         assert (a.filter.sigma_position_km, a.filter.process_noise_acc_m_s2) == (30.0, 1e-5)
         da, db = a.to_dict()["filter"], b.to_dict()["filter"]
         changed = {k for k in da if da[k] != db[k]}
-        assert changed == {"sigma_position_km", "sigma_velocity_m_s", "process_noise_acc_m_s2"}
+        assert changed == {"sigma_position_km", "sigma_velocity_m_s", "process_noise_acc_m_s2", "kappa"}
     jobs = paper.plan_jobs([row], [1], ["paper"], "/nonexistent", fig_cases=False, smoother=False,
                            literal=False)
     assert [r.kind for r in jobs[0].runs] == ["row"]
