@@ -266,6 +266,13 @@ _ALL_ROWS = {r.id: r for r in ROWS + MAGSAT_ROWS}
 # --------------------------------------------------------------------------------------------------
 
 
+def format_overrides(overrides: dict[str, Any]) -> str:
+    """``{"kappa": "3-L", "process_noise_acc_m_s2": 1e-05}`` → ``"kappa 3-L, process_noise_acc_m_s2 1e-05"``
+    (numbers in ``%g``, anything else as written)."""
+    return ", ".join(f"{k} {v:g}" if isinstance(v, (int, float)) and not isinstance(v, bool) else f"{k} {v}"
+                     for k, v in overrides.items())
+
+
 def _finite(x: Any) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(float(x))
 
@@ -1079,7 +1086,7 @@ def render_markdown(res: dict[str, Any]) -> str:
         for r in lit:
             a = r["literal"]
             b = r["regimes"]["paper"]
-            ov = ", ".join(f"{k} {v:g}" for k, v in a["overrides"].items())
+            ov = format_overrides(a["overrides"])
             L.append(f"| {r['id']} | {_paper(r)} | {ov} | {_ms(a['avg_km'])} | {_ms(a['max_km'])} | "
                      f"{_ms(a['sigma_pos_km'])} | {_cov(a)} | {_f(b['avg_km']['mean'])} / "
                      f"{_f(b['max_km']['mean'])} |")

@@ -306,6 +306,12 @@ def test_decimate_recording_keeps_every_kth_sample_with_consecutive_counters(tmp
 # ------------------------------------------------------------------------------------------ end to end
 
 
+def test_literal_overrides_render_numbers_and_strings() -> None:
+    ov = dict(_row("table3-i0").literal)
+    assert paper.format_overrides(ov) == "process_noise_acc_m_s2 1e-05, kappa 3-L"
+    assert paper.format_overrides({"acquisition": True, "n": 3}) == "acquisition True, n 3"
+
+
 def test_quick_run_writes_results(tmp_path: Path) -> None:
     """One row, one seed, both regimes, 2 h arc: results.json/.md with the keys and the ratio."""
     from hil.cli import main
