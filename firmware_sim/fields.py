@@ -58,6 +58,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.signal import lfilter
 
+from hil.geomag.external import dipole_axis_itrf  # a definition (d̂ = −(g₁¹, h₁¹, g₁⁰)/|·|), not a model
 from hil.geomag.igrf import IGRFModel, field_itrf_nT
 from hil.physics.constants import IGRF_REFERENCE_RADIUS_M
 from hil.scenario import Scenario
@@ -166,13 +167,6 @@ def lowes_spectrum_nT2(g: ArrayLike, h: ArrayLike, r_m: float = _A_M) -> FloatAr
 # --------------------------------------------------------------------------------------------------
 # external field
 # --------------------------------------------------------------------------------------------------
-
-
-def dipole_axis_itrf(g: ArrayLike, h: ArrayLike) -> FloatArray:
-    """Unit vector of the boreal geomagnetic pole, ITRF: d̂ = −(g₁¹, h₁¹, g₁⁰)/|·| (3,)."""
-    ga, ha = np.asarray(g), np.asarray(h)
-    d = -np.array([ga[1, 1], ha[1, 1], ga[1, 0]], dtype=np.float64)
-    return np.asarray(d / np.linalg.norm(d))
 
 
 def external_amplitude_nT(t_s: ArrayLike, amplitude_nT: float, period_s: float,

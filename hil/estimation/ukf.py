@@ -506,12 +506,12 @@ class _GatedFilter:
         dec = self._gate.decide(nis, m, self._n_updates)
         warm = self._n_updates >= self._gate.config.warmup_updates
         self._n_updates += 1
-        reason = dec.reason
-        if dec.accepted and self.step_detector is not None and warm:
+        accepted, reason = dec.accepted, dec.reason
+        if accepted and self.step_detector is not None and warm:
             z = nu / math.sqrt(s) if cho is None else np.linalg.solve(cho, nu)  # whitened: L⁻¹ν
             if self.step_detector.observe(z):
-                reason = REASON_STEP
-        if reason != dec.reason or not dec.accepted:
+                accepted, reason = False, REASON_STEP
+        if not accepted:
             self._n_rejected += 1
             self._n_consec += 1
             return UpdateResult(self._t, False, reason, nis, dec.threshold, m, nu, y_pred, S, S_nom,
