@@ -50,7 +50,11 @@ Extras
   (:class:`hil.estimation.smoother.UnscentedRTSSmoother`) runs over the filter's recorded history
   (:func:`hil.estimation.setup.build_filter`, ``record_history`` switched on, driven by the same
   :class:`hil.pipeline.Pipeline`); its average RSS over 20–48 h is compared with the filter's
-  (target ≤ 0.5 ×).
+  (target ≤ 0.5 ×), and so are their own covariances (the σ ratio).
+* Information bound: every judged UKF row of Tables 2–5 also runs with no process noise
+  (:data:`BOUND_OVERRIDES`, paper regime, every seed).  That filter's σ_pos is the linearised Bayesian
+  Cramér–Rao bound of the row — what its |B| samples can give with perfect dynamics — and the table
+  sets the paper's average and ours against it (reported, not judged).
 * Fig. 1 needs Cases A–D at 400 km: extra runs on the table2-400km recording, seed 1, paper regime,
   with ``filter.dynamics`` overridden (and listed beside the paper's Table 2 values for those cases).
 * Figures (matplotlib Agg, PNG, black-and-white line styles as in the paper, log RSS where the paper
@@ -200,6 +204,18 @@ class PaperRow:
 LITERAL_T2_T4: tuple[tuple[str, Any], ...] = (("sigma_position_km", 30.0), ("sigma_velocity_m_s", 30.0),
                                               ("process_noise_acc_m_s2", 1e-5), ("kappa", "3-L"))
 LITERAL_T3: tuple[tuple[str, Any], ...] = (("process_noise_acc_m_s2", 1e-5), ("kappa", "3-L"))
+
+#: The information bound of a row: the same filter, recording and P0 with *no* process noise.  Its
+#: covariance is then the prior plus the Fisher information of every |B| sample so far, linearised along
+#: the estimate (the Bayesian Cramér–Rao bound of the row with perfect dynamics): no estimator that uses
+#: only these samples beats it on average, whatever its dynamic model.
+BOUND_OVERRIDES: tuple[tuple[str, Any], ...] = (("process_noise_acc_m_s2", 0.0), ("process_noise_bstar", 0.0),
+                                                ("process_noise_bias_nT", 0.0))
+
+
+def has_bound(row: PaperRow) -> bool:
+    """Rows whose information bound ``hil paper`` measures: the judged UKF rows of Tables 2–5."""
+    return row.table != "magsat" and row.criterion == "ukf"
 
 
 def _t2(alt: int, avg: float, mx: float) -> PaperRow:
@@ -411,7 +427,8 @@ class RunSpec:
     """One estimation run inside a job.
 
     ``kind``: ``"row"`` (a §6 row), ``"case"`` (Fig. 1 Cases A–D), ``"smoother"`` (Table 2 600 km with
-    the RTS smoother), ``"magsat"``.  ``scenario_toml``: the full scenario (the filter reads only its
+    the RTS smoother), ``"literal"`` (the paper's tuning), ``"bound"`` (no process noise),
+    ``"magsat"``.  ``scenario_toml``: the full scenario (the filter reads only its
     ``[filter]``, epoch, cadence and name).  ``windows``: name → (a, b) h.  ``sample_every``: use the
     job's decimated recording.
     """
@@ -465,11 +482,12 @@ def _windows(row: PaperRow, quick: bool, duration_h: float) -> tuple[tuple[str, 
 
 def plan_jobs(rows: Sequence[PaperRow], seeds: Sequence[int], regimes: Sequence[str], work_dir: str | Path, *,
               quick: bool = False, fig_cases: bool = True, smoother: bool = True,
-              literal: bool = True) -> list[Job]:
+              literal: bool = True, bound: bool = True) -> list[Job]:
     """The jobs for ``rows`` × ``seeds`` × ``regimes`` (one job per recording and seed), longest first.
 
     ``literal``: also run every row that has :attr:`PaperRow.literal` with the paper's own tuning (paper
-    regime, every seed; reported beside the row, not judged).
+    regime, every seed; reported beside the row, not judged).  ``bound``: also run every
+    :func:`has_bound` row with :data:`BOUND_OVERRIDES` (paper regime, every seed; reported).
 
     Fig. 1's Cases A–D ride on the table2-400km job of the first seed (paper regime), the smoother on
     every table2-600km paper-regime job; MAGSAT rows give one job per seed (the recording for
@@ -498,6 +516,12 @@ def plan_jobs(rows: Sequence[PaperRow], seeds: Sequence[int], regimes: Sequence[
                                       filter_overrides=row.overrides + row.literal, duration_h=dur,
                                       name_suffix=f"-literal-s{seed}")
                     g["runs"].append(RunSpec(row.id, "literal", regime, seed, row.filter_type, ls.to_toml(),
+                                             wins))
+                if bound and has_bound(row) and regime == "paper":
+                    bs = row_scenario(row.scenario_path, seed=seed, field_model=REGIME_FIELD[regime],
+                                      filter_overrides=row.overrides + BOUND_OVERRIDES, duration_h=dur,
+                                      name_suffix=f"-bound-s{seed}")
+                    g["runs"].append(RunSpec(row.id, "bound", regime, seed, row.filter_type, bs.to_toml(),
                                              wins))
                 if fig_cases and row.id == "table2-400km" and regime == "paper" and seed == seeds[0]:
                     for case in ("A", "B", "C", "D"):
@@ -726,7 +750,10 @@ def _smooth(rec_dir: Path, scenario: Any, windows: Windows) -> dict[str, Any]:
                      "filter_max_km": float(np.max(fa["rss_km"][wf])) if wf.any() else None,
                      "smoother_avg_km": s_avg, "smoother_max_km": float(np.max(rs[w])) if w.any() else None,
                      "smoother_sigma_pos_km": float(np.mean(ss[w])) if w.any() else None,
+                     "filter_sigma_pos_km": float(np.mean(fa["sigma_pos_km"][wf])) if wf.any() else None,
                      "ratio": s_avg / f_avg if s_avg is not None and f_avg else None}
+        f_sig, s_sig = out[name]["filter_sigma_pos_km"], out[name]["smoother_sigma_pos_km"]
+        out[name]["sigma_ratio"] = s_sig / f_sig if s_sig is not None and f_sig else None
     return out
 
 
@@ -909,6 +936,12 @@ def build_results(rows: Sequence[PaperRow], job_results: Sequence[dict[str, Any]
             la["overrides"] = dict(row.literal)
             la["runs"] = [{k: r.get(k) for k in ("seed", "stats", "wall_s", "error")} for r in lit]
             entry["literal"] = la
+        bnd = by.get((row.id, "bound", "paper"), [])
+        if bnd:
+            ba = aggregate_runs(row, bnd)
+            ba["overrides"] = dict(BOUND_OVERRIDES)
+            ba["runs"] = [{k: r.get(k) for k in ("seed", "stats", "wall_s", "error")} for r in bnd]
+            entry["bound"] = ba
         judged = entry["regimes"].get("realistic" if row.table == "magsat" else "paper")
         if judged:
             paper_avg[row.id] = judged["avg_km"]["mean"]
@@ -936,6 +969,7 @@ def build_results(rows: Sequence[PaperRow], job_results: Sequence[dict[str, Any]
                       "smoother_avg_km": _spread([s["main"]["smoother_avg_km"] for s in smoother]),
                       "smoother_max_km": _spread([s["main"]["smoother_max_km"] for s in smoother]),
                       "ratio": _spread(ratios),
+                      "sigma_ratio": _spread([s["main"].get("sigma_ratio") for s in smoother]),
                       "status": "pass" if all(_finite(x) and x <= SMOOTHER_TARGET for x in ratios)
                       else "fail",
                       "runs": smoother}
@@ -1091,6 +1125,29 @@ def render_markdown(res: dict[str, Any]) -> str:
                      f"{_ms(a['sigma_pos_km'])} | {_cov(a)} | {_f(b['avg_km']['mean'])} / "
                      f"{_f(b['max_km']['mean'])} |")
         L.append("")
+    bd = [r for r in res["rows"] if r.get("bound") and "paper" in r["regimes"]]
+    if bd:
+        L += ["## Information bound (paper regime; reported, not judged)", "",
+              "The same filter, recording and P0 with no process noise ("
+              + format_overrides(dict(BOUND_OVERRIDES)) + "): its σ_pos is then the linearised Bayesian "
+              "Cramér–Rao bound of the row, i.e. what these |B| samples can give with perfect dynamics, "
+              "for any estimator.  An unbiased estimator at the bound has a mean RSS of about 0.8–0.9 × "
+              "σ_pos (0.8 when one axis dominates).  Its own avg shows what dropping the process noise "
+              "costs against a truth the filter's dynamics do not match.", "",
+              "| row | paper avg (max) | ours avg | ours σ_pos | bound σ_pos | paper avg / bound "
+              "| ours avg / bound | bound run avg |", "|---|---|---|---|---|---|---|---|"]
+        for r in bd:
+            a = r["bound"]
+            b = r["regimes"]["paper"]
+            sb = a["sigma_pos_km"]["mean"]
+            pr = r["paper"]["avg_km"]
+            ok = _finite(sb) and sb > 0.0
+            L.append(f"| {r['id']} | {_paper(r)} | {_f(b['avg_km']['mean'])} | "
+                     f"{_f(b['sigma_pos_km']['mean'])} | {_ms(a['sigma_pos_km'])} | "
+                     f"{_f(pr / sb if ok and pr is not None else None)} | "
+                     f"{_f(b['avg_km']['mean'] / sb if ok and _finite(b['avg_km']['mean']) else None)} | "
+                     f"{_ms(a['avg_km'])} |")
+        L.append("")
     mg = [r for r in res["rows"] if r["table"] == "magsat" and r["regimes"]]
     if mg:
         L += ["## MAGSAT-like recording (realistic by construction: filter IGRF3 vs DGRF1980 + crustal + "
@@ -1114,11 +1171,16 @@ def render_markdown(res: dict[str, Any]) -> str:
     sm = res.get("smoother")
     if sm:
         L += ["## Unscented RTS smoother (table2-600km, paper regime)", "",
-              "| filter avg | smoother avg | smoother max | smoother/filter | target | status |",
-              "|---|---|---|---|---|---|",
+              "σ ratio = the smoother's mean √trace P_rr over the filter's (their own covariances).  For a "
+              "filter whose error matches its σ, the smoothed covariance combines the forward filter's with "
+              "the backward prediction's, which is no smaller; in a steady state that bounds the σ ratio "
+              "near 1/√2 ≈ 0.71, so an error ratio far below it needs a filter that is worse than its own "
+              "σ says.", "",
+              "| filter avg | smoother avg | smoother max | smoother/filter | σ ratio | target | status |",
+              "|---|---|---|---|---|---|---|",
               f"| {_ms(sm['filter_avg_km'], '.3f')} | {_ms(sm['smoother_avg_km'], '.3f')} | "
-              f"{_ms(sm['smoother_max_km'], '.3f')} | {_ms(sm['ratio'])} | ≤ {sm['target_ratio']:g} | "
-              f"**{sm['status']}** |", ""]
+              f"{_ms(sm['smoother_max_km'], '.3f')} | {_ms(sm['ratio'])} | "
+              f"{_ms(sm.get('sigma_ratio') or {})} | ≤ {sm['target_ratio']:g} | **{sm['status']}** |", ""]
     if res.get("fig1_cases"):
         L += ["## Table 2 at 400 km, other dynamic models (Fig. 1; seed "
               f"{res['fig1_cases'][0]['seed']}, paper regime)", "",
@@ -1337,8 +1399,9 @@ def register(subparsers: Any) -> None:
     p.add_argument("--rows", nargs="+", default=None, metavar="ID",
                    help="only these row ids (e.g. table2-600km)")
     p.add_argument("--no-figures", action="store_true", help="do not draw the PNG figures")
-    p.add_argument("--no-extras", action="store_true", help="skip the smoother, Fig. 1's Cases A–D and the "
-                   "rows with the paper's literal tuning")
+    p.add_argument("--no-extras", action="store_true",
+                   help="skip the smoother, Fig. 1's Cases A–D, the information bound and the rows with the "
+                        "paper's literal tuning")
     p.add_argument("--quick", action="store_true",
                    help=f"short arcs ({QUICK_DURATION_H:g} h; windows = second half) for tests and smoke "
                         "runs")
@@ -1381,7 +1444,8 @@ def run(args: argparse.Namespace) -> int:
     regimes = REGIME_SETS.get(args.regime, (args.regime,))
     work.mkdir(parents=True, exist_ok=True)
     jobs = plan_jobs(rows, args.seeds, regimes, work, quick=args.quick, fig_cases=not args.no_extras,
-                     smoother=not args.no_extras, literal=not args.no_extras)
+                     smoother=not args.no_extras, literal=not args.no_extras,
+                     bound=not args.no_extras)
     n_runs = sum(len(j.runs) for j in jobs)
     _note(f"hil paper: {len(rows)} rows, {len(jobs)} recordings, {n_runs} runs, {args.jobs} jobs; "
           f"work {work}")

@@ -180,7 +180,7 @@ def test_overrides_and_shared_recordings() -> None:
     assert recording_key(a) != recording_key(row_scenario(p, seed=3))
     assert recording_key(a) != recording_key(row_scenario(p, seed=2, duration_h=2.0))
     jobs = paper.plan_jobs([_row("table5-ukf-10s"), _row("table5-ekf-10s")], [1, 2], ["paper", "realistic"],
-                           "/nonexistent", fig_cases=False, smoother=False)
+                           "/nonexistent", fig_cases=False, smoother=False, bound=False)
     assert len(jobs) == 2 and all(len(j.runs) == 4 for j in jobs)
     assert {(r.filter_type, r.regime) for r in jobs[0].runs} == {(t, g) for t in ("ukf", "ekf")
                                                                   for g in ("paper", "realistic")}
@@ -197,7 +197,7 @@ def test_literal_tuning_runs_ride_on_the_row_recording() -> None:
     with the paper's P0, σ_w and κ and nothing else changed; ``literal=False`` drops them."""
     row = _row("table2-600km")
     jobs = paper.plan_jobs([row], [1, 2], ["paper", "realistic"], "/nonexistent", fig_cases=False,
-                           smoother=False)
+                           smoother=False, bound=False)
     assert len(jobs) == 2
     for j in jobs:
         kinds = sorted((r.kind, r.regime) for r in j.runs)
@@ -211,9 +211,58 @@ def test_literal_tuning_runs_ride_on_the_row_recording() -> None:
         changed = {k for k in da if da[k] != db[k]}
         assert changed == {"sigma_position_km", "sigma_velocity_m_s", "process_noise_acc_m_s2", "kappa"}
     jobs = paper.plan_jobs([row], [1], ["paper"], "/nonexistent", fig_cases=False, smoother=False,
-                           literal=False)
+                           literal=False, bound=False)
     assert [r.kind for r in jobs[0].runs] == ["row"]
     assert not _row("table5-ukf-10s").literal  # Table 5 runs the paper's own tuning
+
+
+def test_bound_runs_drop_only_the_process_noise() -> None:
+    """Judged UKF rows of Tables 2–5 get one information-bound run per seed (paper regime) on the row's own
+    recording, with every process-noise key zeroed and nothing else changed; other rows get none."""
+    row = _row("table4-noise100")
+    jobs = paper.plan_jobs([row], [1, 2], ["paper", "realistic"], "/nonexistent", fig_cases=False,
+                           smoother=False, literal=False)
+    for j in jobs:
+        assert sorted((r.kind, r.regime) for r in j.runs) == [("bound", "paper"), ("row", "paper"),
+                                                                ("row", "realistic")]
+        bnd = next(r for r in j.runs if r.kind == "bound")
+        base = next(r for r in j.runs if r.kind == "row" and r.regime == "paper")
+        a, b = parse_scenario(bnd.scenario_toml), parse_scenario(base.scenario_toml)
+        assert recording_key(a) == recording_key(b)
+        da, db = a.to_dict()["filter"], b.to_dict()["filter"]
+        assert {k for k in da if da[k] != db[k]} == {"process_noise_acc_m_s2", "process_noise_bstar",
+                                                     "process_noise_bias_nT"}
+        assert a.filter.process_noise_acc_m_s2 == a.filter.process_noise_bstar == 0.0
+    assert {r.id for r in paper.ROWS if paper.has_bound(r)} == {
+        r.id for r in paper.ROWS if r.criterion == "ukf"}
+    for rid in ("table4-bias50-noest", "table5-ekf-10s"):
+        jobs = paper.plan_jobs([_row(rid)], [1], ["paper"], "/nonexistent", fig_cases=False, smoother=False,
+                               literal=False)
+        assert "bound" not in {r.kind for j in jobs for r in j.runs}
+
+
+def test_bound_and_smoother_sigma_from_real_runs(tmp_path: Path) -> None:
+    """A 2 h arc of Table 2 at 600 km with the smoother and the bound run: without process noise the
+    filter's own σ_pos is smaller (the covariance is monotone in Q), the smoother's σ is below the
+    filter's, and both tables render."""
+    rows = [_row("table2-600km")]
+    jobs = paper.plan_jobs(rows, [1], ["paper"], tmp_path, quick=True, fig_cases=False, literal=False)
+    assert sorted(r.kind for j in jobs for r in j.runs) == ["bound", "row", "smoother"]
+    results = [paper.run_job(j) for j in jobs]
+    assert not any(r.get("error") for j in results for r in j["runs"])
+    res = paper.build_results(rows, results, seeds=[1], regimes=["paper"], quick=True, wall_s=1.0, jobs=1,
+                              git_commit="test")
+    (row,) = res["rows"]
+    s_row = row["regimes"]["paper"]["sigma_pos_km"]["mean"]
+    s_bound = row["bound"]["sigma_pos_km"]["mean"]
+    assert 0.0 < s_bound < s_row
+    sm = res["smoother"]
+    assert 0.0 < sm["sigma_ratio"]["mean"] < 1.0
+    md = paper.render_markdown(res)
+    assert "## Information bound" in md and "σ ratio" in md
+    line = next(ln for ln in md.splitlines() if ln.startswith("| table2-600km") and "0.45 (1.12)" in ln
+                and ln.count("|") == 9)
+    assert f"{0.45 / s_bound:.2f}" in line
 
 
 # ------------------------------------------------------------------------------------------ verdicts
