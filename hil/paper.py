@@ -200,10 +200,12 @@ class PaperRow:
 
 
 #: The paper's own P0, σ_w and κ for Tables 2 and 4 (§III.A, §III.C) and Table 3 (§III.B), where the scenario
-#: files use P0 = 100 km / 100 m/s, σ_w = the RMS of the unmodelled gravity and κ = 0 (see their headers).
+#: files use P0 = 100 km / 100 m/s, σ_w = the RMS of the unmodelled gravity and κ = 0, and Table 3 an
+#: acquisition mode with underweighting (see their headers).
 LITERAL_T2_T4: tuple[tuple[str, Any], ...] = (("sigma_position_km", 30.0), ("sigma_velocity_m_s", 30.0),
                                               ("process_noise_acc_m_s2", 1e-5), ("kappa", "3-L"))
-LITERAL_T3: tuple[tuple[str, Any], ...] = (("process_noise_acc_m_s2", 1e-5), ("kappa", "3-L"))
+LITERAL_T3: tuple[tuple[str, Any], ...] = (("process_noise_acc_m_s2", 1e-5), ("kappa", "3-L"),
+                                           ("acquisition", False))
 
 #: The information bound of a row: the same filter, recording and P0 with *no* process noise.  Its
 #: covariance is then the prior plus the Fisher information of every |B| sample so far, linearised along

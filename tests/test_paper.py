@@ -89,7 +89,9 @@ def _common(sc: Scenario, *, dt_s: float = 30.0, noise: float = 20.0, L: int = 1
     assert (sc.orbit.raan_deg, sc.orbit.arg_perigee_deg, sc.orbit.true_anomaly_deg) == (0.0, 0.0, 0.0)
     assert f.initial_velocity_error_m_s == (0.0, 0.0, 0.0)
     assert f.process_noise_bstar == 1e-5 and f.sigma_bstar == 0.001
-    assert math.isinf(f.gate_nis) and not f.acquisition  # the paper's filter: no gate, no acquisition mode
+    assert math.isinf(f.gate_nis)  # the paper's filter: no gate
+    # no acquisition mode, except Table 3 (underweighting from its 300 km start; see the headers)
+    assert f.acquisition == (sc.name.startswith("table3-"))
 
 
 def _literal(rid: str) -> Scenario:
@@ -126,9 +128,10 @@ def test_table3_scenarios_match_the_paper() -> None:
         f = sc.filter
         assert f.initial_position_error_km == (300.0, 300.0, 300.0)
         assert (f.sigma_position_km, f.sigma_velocity_m_s) == (100.0, 100.0)
+        assert f.acquisition and f.acquisition_underweight == 2.0  # not the paper's: see the header
         lf = _literal(f"table3-i{inc}").filter
         assert (lf.sigma_position_km, lf.sigma_velocity_m_s) == (100.0, 100.0)
-        assert lf.process_noise_acc_m_s2 == 1e-5 and lf.kappa == "3-L"
+        assert lf.process_noise_acc_m_s2 == 1e-5 and lf.kappa == "3-L" and not lf.acquisition
 
 
 def test_table4_scenarios_match_the_paper() -> None:
@@ -357,7 +360,7 @@ def test_decimate_recording_keeps_every_kth_sample_with_consecutive_counters(tmp
 
 def test_literal_overrides_render_numbers_and_strings() -> None:
     ov = dict(_row("table3-i0").literal)
-    assert paper.format_overrides(ov) == "process_noise_acc_m_s2 1e-05, kappa 3-L"
+    assert paper.format_overrides(ov) == "process_noise_acc_m_s2 1e-05, kappa 3-L, acquisition False"
     assert paper.format_overrides({"acquisition": True, "n": 3}) == "acquisition True, n 3"
 
 
