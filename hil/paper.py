@@ -209,8 +209,8 @@ LITERAL_T3: tuple[tuple[str, Any], ...] = (("process_noise_acc_m_s2", 1e-5), ("k
 
 #: The information bound of a row: the same filter, recording and P0 with *no* process noise.  Its
 #: covariance is then the prior plus the Fisher information of every |B| sample so far, linearised along
-#: the estimate (the Bayesian Cramér–Rao bound of the row with perfect dynamics): no estimator that uses
-#: only these samples beats it on average, whatever its dynamic model.
+#: the estimate (the Bayesian Cramér–Rao bound of the row, were the dynamics exactly the filter's
+#: deterministic model): no estimator that uses only these samples beats it on average.
 BOUND_OVERRIDES: tuple[tuple[str, Any], ...] = (("process_noise_acc_m_s2", 0.0), ("process_noise_bstar", 0.0),
                                                 ("process_noise_bias_nT", 0.0))
 
