@@ -220,6 +220,16 @@ def has_bound(row: PaperRow) -> bool:
     return row.table != "magsat" and row.criterion == "ukf"
 
 
+def _side_runs(row: PaperRow, literal: bool, bound: bool) -> list[tuple[str, tuple[tuple[str, Any], ...]]]:
+    """The extra paper-regime runs of ``row`` on its own recordings: ``(kind, [filter] overrides)``."""
+    out: list[tuple[str, tuple[tuple[str, Any], ...]]] = []
+    if literal and row.literal:
+        out.append(("literal", row.literal))
+    if bound and has_bound(row):
+        out.append(("bound", BOUND_OVERRIDES))
+    return out
+
+
 def _t2(alt: int, avg: float, mx: float) -> PaperRow:
     return PaperRow(f"table2-{alt}km", "table2", f"Case E, {alt} km, i 98.3°, 30 s", f"table2-{alt}km.toml",
                     avg, mx, literal=LITERAL_T2_T4)
@@ -513,18 +523,11 @@ def plan_jobs(rows: Sequence[PaperRow], seeds: Sequence[int], regimes: Sequence[
                 if smoother and row.id == "table2-600km" and regime == "paper":
                     g["runs"].append(RunSpec(row.id, "smoother", regime, seed, row.filter_type, sc.to_toml(),
                                              wins))
-                if literal and row.literal and regime == "paper":
-                    ls = row_scenario(row.scenario_path, seed=seed, field_model=REGIME_FIELD[regime],
-                                      filter_overrides=row.overrides + row.literal, duration_h=dur,
-                                      name_suffix=f"-literal-s{seed}")
-                    g["runs"].append(RunSpec(row.id, "literal", regime, seed, row.filter_type, ls.to_toml(),
-                                             wins))
-                if bound and has_bound(row) and regime == "paper":
-                    bs = row_scenario(row.scenario_path, seed=seed, field_model=REGIME_FIELD[regime],
-                                      filter_overrides=row.overrides + BOUND_OVERRIDES, duration_h=dur,
-                                      name_suffix=f"-bound-s{seed}")
-                    g["runs"].append(RunSpec(row.id, "bound", regime, seed, row.filter_type, bs.to_toml(),
-                                             wins))
+                for kind, extra in _side_runs(row, literal, bound) if regime == "paper" else ():
+                    xs = row_scenario(row.scenario_path, seed=seed, field_model=REGIME_FIELD[regime],
+                                      filter_overrides=row.overrides + extra, duration_h=dur,
+                                      name_suffix=f"-{kind}-s{seed}")
+                    g["runs"].append(RunSpec(row.id, kind, regime, seed, row.filter_type, xs.to_toml(), wins))
                 if fig_cases and row.id == "table2-400km" and regime == "paper" and seed == seeds[0]:
                     for case in ("A", "B", "C", "D"):
                         cs = row_scenario(row.scenario_path, seed=seed, field_model=REGIME_FIELD[regime],
@@ -932,18 +935,13 @@ def build_results(rows: Sequence[PaperRow], job_results: Sequence[dict[str, Any]
             agg["runs"] = [{k: r.get(k) for k in ("seed", "stats", "wall_s", "estimate_wall_s", "transitions",
                                                    "error", "track_file")} for r in rr]
             entry["regimes"][regime] = agg
-        lit = by.get((row.id, "literal", "paper"), [])
-        if lit:
-            la = aggregate_runs(row, lit)
-            la["overrides"] = dict(row.literal)
-            la["runs"] = [{k: r.get(k) for k in ("seed", "stats", "wall_s", "error")} for r in lit]
-            entry["literal"] = la
-        bnd = by.get((row.id, "bound", "paper"), [])
-        if bnd:
-            ba = aggregate_runs(row, bnd)
-            ba["overrides"] = dict(BOUND_OVERRIDES)
-            ba["runs"] = [{k: r.get(k) for k in ("seed", "stats", "wall_s", "error")} for r in bnd]
-            entry["bound"] = ba
+        for kind, extra in _side_runs(row, True, True):
+            side = by.get((row.id, kind, "paper"), [])
+            if side:
+                sa = aggregate_runs(row, side)
+                sa["overrides"] = dict(extra)
+                sa["runs"] = [{k: r.get(k) for k in ("seed", "stats", "wall_s", "error")} for r in side]
+                entry[kind] = sa
         judged = entry["regimes"].get("realistic" if row.table == "magsat" else "paper")
         if judged:
             paper_avg[row.id] = judged["avg_km"]["mean"]
