@@ -200,19 +200,20 @@ class PaperRow:
 
 
 #: The paper's own P0, σ_w and κ for Tables 2 and 4 (§III.A, §III.C) and Table 3 (§III.B), where the scenario
-#: files use P0 = 100 km / 100 m/s, σ_w = the RMS of the unmodelled gravity and κ = 0, and Table 3 an
-#: acquisition mode with underweighting (see their headers).
+#: files use P0 = 100 km / 100 m/s, σ_w per RSW axis from the unmodelled gravity and κ = 0, and Table 3 an
+#: acquisition mode with underweighting (see their headers).  ``None`` unsets a key (isotropic σ_w).
+_ISOTROPIC: tuple[tuple[str, Any], ...] = (("process_noise_acc_rsw_m_s2", None),)
 LITERAL_T2_T4: tuple[tuple[str, Any], ...] = (("sigma_position_km", 30.0), ("sigma_velocity_m_s", 30.0),
-                                              ("process_noise_acc_m_s2", 1e-5), ("kappa", "3-L"))
-LITERAL_T3: tuple[tuple[str, Any], ...] = (("process_noise_acc_m_s2", 1e-5), ("kappa", "3-L"),
+                                              ("process_noise_acc_m_s2", 1e-5), *_ISOTROPIC, ("kappa", "3-L"))
+LITERAL_T3: tuple[tuple[str, Any], ...] = (("process_noise_acc_m_s2", 1e-5), *_ISOTROPIC, ("kappa", "3-L"),
                                            ("acquisition", False))
 
 #: The information bound of a row: the same filter, recording and P0 with *no* process noise.  Its
 #: covariance is then the prior plus the Fisher information of every |B| sample so far, linearised along
 #: the estimate (the Bayesian Cramér–Rao bound of the row, were the dynamics exactly the filter's
 #: deterministic model): no estimator that uses only these samples beats it on average.
-BOUND_OVERRIDES: tuple[tuple[str, Any], ...] = (("process_noise_acc_m_s2", 0.0), ("process_noise_bstar", 0.0),
-                                                ("process_noise_bias_nT", 0.0))
+BOUND_OVERRIDES: tuple[tuple[str, Any], ...] = (("process_noise_acc_m_s2", 0.0), *_ISOTROPIC,
+                                                ("process_noise_bstar", 0.0), ("process_noise_bias_nT", 0.0))
 
 
 def has_bound(row: PaperRow) -> bool:
@@ -296,9 +297,9 @@ _ALL_ROWS = {r.id: r for r in ROWS + MAGSAT_ROWS}
 
 def format_overrides(overrides: dict[str, Any]) -> str:
     """``{"kappa": "3-L", "process_noise_acc_m_s2": 1e-05}`` → ``"kappa 3-L, process_noise_acc_m_s2 1e-05"``
-    (numbers in ``%g``, anything else as written)."""
-    return ", ".join(f"{k} {v:g}" if isinstance(v, (int, float)) and not isinstance(v, bool) else f"{k} {v}"
-                     for k, v in overrides.items())
+    (numbers in ``%g``, ``None`` as "unset", anything else as written)."""
+    return ", ".join(f"{k} {v:g}" if isinstance(v, (int, float)) and not isinstance(v, bool)
+                     else f"{k} unset" if v is None else f"{k} {v}" for k, v in overrides.items())
 
 
 def _finite(x: Any) -> bool:

@@ -251,6 +251,11 @@ class _Check:
         self._set(name, v)
         return v
 
+    def opt_vector(self, name: str, n: int, **bounds: Any) -> tuple[float, ...] | None:
+        if getattr(self.obj, name) is None:
+            return None
+        return self.vector(name, n, **bounds)
+
 
 def _toml_name(f: dataclasses.Field[Any]) -> str:
     return str(f.metadata.get("toml", f.name))
@@ -532,6 +537,11 @@ class FilterSpec:
 
     ================================ ============== ==============================================
     ``sigma_bias_nT``                50.0           P0 1σ of each bias state, nT, (0, 1e5]
+    ``process_noise_acc_rsw_m_s2``   unset          [σ_R, σ_S, σ_W] m/s², each [0, 1]: the acceleration
+                                                    noise per axis of the RSW frame (radial,
+                                                    along-track, cross-track) of the mean state at
+                                                    the start of each prediction; when set it
+                                                    replaces the isotropic ``process_noise_acc_m_s2``
     ``gate_nis``                     25.0           reject when NIS = νᵀS⁻¹ν exceeds this, (0, inf];
                                                     inf = no gate.  25 = a 5σ scalar innovation
                                                     (false-reject p ≈ 5.7e-7; 1.6e-5 for 3-D vector)
@@ -598,6 +608,7 @@ class FilterSpec:
     beta: float = 2.0
     kappa: float | str = _KAPPA_3_MINUS_L
     sigma_bias_nT: float = 50.0
+    process_noise_acc_rsw_m_s2: tuple[float, float, float] | None = None
     gate_nis: float = 25.0
     gate_warmup_updates: int = 10
     acquisition: bool = False
@@ -668,6 +679,7 @@ class FilterSpec:
                 raise ConfigError(f"filter.kappa = {_show(kappa)}: L + kappa must be > 0 (L = {self.L})",
                                   key="filter.kappa")
         c.number("sigma_bias_nT", lo=0.0, hi=1e5, lo_open=True)
+        c.opt_vector("process_noise_acc_rsw_m_s2", 3, lo=0.0, hi=1.0)
         c.number("gate_nis", lo=0.0, lo_open=True, allow_inf=True)
         c.integer("gate_warmup_updates", lo=0, hi=10**9)
         c.boolean("acquisition")

@@ -83,7 +83,7 @@ class _Lin:
     def propagate(self, x: np.ndarray, w: np.ndarray, t0: float, t1: float) -> np.ndarray:
         return x @ self.F().T + w @ self.G().T
 
-    def process_noise_cov(self, t0: float, t1: float) -> np.ndarray:
+    def process_noise_cov(self, t0: float, t1: float, x: np.ndarray | None = None) -> np.ndarray:
         return np.array([[self.q_acc**2]])
 
     def predict(self, x: np.ndarray, t: float) -> np.ndarray:

@@ -49,7 +49,7 @@ class ConstantVelocity:
         dt = t1_s - t0_s
         return _F(dt) @ x, _F(dt), _G(dt)
 
-    def process_noise_cov(self, t0_s, t1_s):
+    def process_noise_cov(self, t0_s, t1_s, x=None):
         return SIGMA_A_M_S2**2 * np.eye(2)
 
 

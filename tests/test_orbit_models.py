@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from hil.errors import ConfigError, EstimationError
 from hil.estimation.ekf import ExtendedKalmanFilter
 from hil.estimation.field_measurement import ScalarBiasFieldModel, ScalarFieldModel, VectorFieldModel
 from hil.estimation.orbit_process import EnvironmentCache, OrbitProcessModel, rk4_substeps
@@ -38,7 +39,7 @@ from hil.physics.atmosphere import load_harris_priester_table
 from hil.physics.forces import Environment, ForceModel, acceleration_j2000_m_s2, paper_case
 from hil.physics.frames import geodetic_from_itrf
 from hil.physics.gravity import load_gravity_field
-from hil.physics.orbits import cartesian_to_kepler, kepler_to_cartesian
+from hil.physics.orbits import cartesian_to_kepler, kepler_to_cartesian, rsw_matrix
 from hil.physics.time import PAPER_EOP_2000, Timescale
 
 EPOCH = "2000-01-01T12:00:00Z"
@@ -198,6 +199,59 @@ def test_process_noise_cov(cache: EnvironmentCache) -> None:
     assert np.count_nonzero(Q - np.diag(np.diag(Q))) == 0
 
 
+def test_process_noise_in_the_rsw_frame_follows_the_mean_state(cache: EnvironmentCache) -> None:
+    """σ per RSW axis: in the frame of the mean state Q's acceleration block is diag(σ_R², σ_S², σ_W²);
+    it turns with the orbit, keeps its trace and the other blocks; isotropic σ is the J2000 form."""
+    sig = (6e-5, 2e-6, 4e-5)
+    pm = _model("E", 1, cache, sigma_acc_m_s2=1.0, sigma_acc_rsw_m_s2=sig, sigma_bias_nT=0.1)
+    iso = _model("E", 1, cache, sigma_acc_m_s2=3e-5, sigma_bias_nT=0.1)
+    x = _state(600.0, pm.layout)
+    with pytest.raises(EstimationError, match="mean state"):
+        pm.process_noise_cov(0.0, 30.0)
+    for k in range(4):  # four points around a revolution of an inclined orbit
+        xk = pm.propagate(x, np.zeros(pm.layout.q), 0.0, 1450.0 * k)
+        Q = pm.process_noise_cov(0.0, 30.0, xk)
+        M = rsw_matrix(xk[:3], xk[3:6])
+        np.testing.assert_allclose(M @ Q[:3, :3] @ M.T, np.diag(np.square(sig)), atol=1e-22)
+        assert np.trace(Q[:3, :3]) == pytest.approx(sum(s * s for s in sig), rel=1e-12)
+        np.testing.assert_array_equal(Q[3:, 3:], iso.process_noise_cov(0.0, 30.0)[3:, 3:])
+        assert np.all(Q[:3, 3:] == 0.0)
+    # an along-track-only noise moves sigma points along v̂ only (the UKF's augmented points)
+    Qs = _model("E", 0, cache, sigma_acc_rsw_m_s2=(0.0, 1e-4, 0.0)).process_noise_cov(0.0, 30.0, xk[:7])
+    v_hat = xk[3:6] / np.linalg.norm(xk[3:6])
+    s_hat = rsw_matrix(xk[:3], xk[3:6])[1]
+    np.testing.assert_allclose(Qs[:3, :3], 1e-8 * np.outer(s_hat, s_hat), atol=1e-22)
+    assert abs(float(s_hat @ v_hat)) > 0.999  # near-circular: S ≈ v̂
+    same = _model("E", 1, cache, sigma_acc_rsw_m_s2=(3e-5,) * 3, sigma_bias_nT=0.1)
+    np.testing.assert_allclose(same.process_noise_cov(0.0, 30.0, x), iso.process_noise_cov(0.0, 30.0),
+                               atol=1e-24)
+    with pytest.raises(ConfigError, match="sigma_acc_rsw"):
+        _model("E", 0, cache, sigma_acc_rsw_m_s2=(1e-5, -1.0, 1e-5))
+
+
+def test_filters_use_the_rsw_noise_of_their_own_mean(cache: EnvironmentCache, igrf: IGRFModel) -> None:
+    """One predict of UKF and EKF with along-track-only noise: what the noise adds to the velocity
+    covariance is rank one, σ_S² Δt² along Ŝ of the mean at t₀ (the acceleration is held over Δt)."""
+    dP = {}
+    for name, cls in (("ukf", UnscentedKalmanFilter), ("ekf", ExtendedKalmanFilter)):
+        out = []
+        for rsw in ((0.0, 0.0, 0.0), (0.0, 1e-3, 0.0)):
+            pm = _model("E", 0, cache, sigma_acc_rsw_m_s2=rsw, sigma_bstar_rate=0.0)
+            x = _state(600.0, pm.layout)
+            P0 = np.diag([1e2] * 3 + [1e-2] * 3 + [1e-8])
+            f = cls(pm, ScalarFieldModel(igrf, cache, pm.layout, 20.0), FilterState(0.0, x, P0))
+            f.predict(60.0)
+            out.append(f.P)
+        dP[name] = out[1] - out[0]
+        w, V = np.linalg.eigh(0.5 * (dP[name][3:6, 3:6] + dP[name][3:6, 3:6].T))
+        assert w[-1] == pytest.approx((1e-3 * 60.0) ** 2, rel=0.01)
+        assert max(abs(w[0]), abs(w[1])) < 1e-3 * w[-1]
+        assert abs(float(V[:, -1] @ rsw_matrix(x[:3], x[3:6])[1])) > 0.9999
+    # UKF and EKF add the same covariance (r and v blocks; tolerance 0.1 % of σ_S²Δt² times Δt)
+    np.testing.assert_allclose(dP["ukf"][:6, :6], dP["ekf"][:6, :6], rtol=0.0,
+                               atol=1e-3 * (1e-3 * 60.0) ** 2 * 60.0)
+
+
 # ------------------------------------------------------------------------------------------ STM, Γ
 def test_stm_and_gamma_against_finite_differences(cache: EnvironmentCache) -> None:
     pm = _model("E", 1, cache)
@@ -282,7 +336,6 @@ def test_bias_model_with_identity_attitude_is_norm_of_field_plus_bias(
 
 
 def test_attitude_is_required_and_bound_per_sample(cache: EnvironmentCache, igrf: IGRFModel) -> None:
-    from hil.errors import EstimationError
 
     lay = StateLayout(True, 1)
     m = ScalarBiasFieldModel(igrf, cache, lay, 20.0)

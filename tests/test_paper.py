@@ -211,8 +211,10 @@ def test_literal_tuning_runs_ride_on_the_row_recording() -> None:
         assert recording_key(a) == recording_key(b)
         assert (a.filter.sigma_position_km, a.filter.process_noise_acc_m_s2) == (30.0, 1e-5)
         da, db = a.to_dict()["filter"], b.to_dict()["filter"]
-        changed = {k for k in da if da[k] != db[k]}
-        assert changed == {"sigma_position_km", "sigma_velocity_m_s", "process_noise_acc_m_s2", "kappa"}
+        changed = {k for k in da.keys() | db.keys() if da.get(k) != db.get(k)}
+        # the row's σ_w is per RSW axis (its isotropic key then left at the paper's default); the paper's isotropic
+        assert b.filter.process_noise_acc_rsw_m_s2 is not None and a.filter.process_noise_acc_rsw_m_s2 is None
+        assert changed == {"sigma_position_km", "sigma_velocity_m_s", "process_noise_acc_rsw_m_s2", "kappa"}
     jobs = paper.plan_jobs([row], [1], ["paper"], "/nonexistent", fig_cases=False, smoother=False,
                            literal=False, bound=False)
     assert [r.kind for r in jobs[0].runs] == ["row"]
@@ -233,9 +235,11 @@ def test_bound_runs_drop_only_the_process_noise() -> None:
         a, b = parse_scenario(bnd.scenario_toml), parse_scenario(base.scenario_toml)
         assert recording_key(a) == recording_key(b)
         da, db = a.to_dict()["filter"], b.to_dict()["filter"]
-        assert {k for k in da if da[k] != db[k]} == {"process_noise_acc_m_s2", "process_noise_bstar",
-                                                     "process_noise_bias_nT"}
+        rsw = {"process_noise_acc_rsw_m_s2"} if b.filter.process_noise_acc_rsw_m_s2 is not None else set()
+        assert {k for k in da.keys() | db.keys() if da.get(k) != db.get(k)} == {
+            "process_noise_acc_m_s2", "process_noise_bstar", "process_noise_bias_nT"} | rsw
         assert a.filter.process_noise_acc_m_s2 == a.filter.process_noise_bstar == 0.0
+        assert a.filter.process_noise_acc_rsw_m_s2 is None
     assert {r.id for r in paper.ROWS if paper.has_bound(r)} == {
         r.id for r in paper.ROWS if r.criterion == "ukf"}
     for rid in ("table4-bias50-noest", "table5-ekf-10s"):
@@ -360,7 +364,8 @@ def test_decimate_recording_keeps_every_kth_sample_with_consecutive_counters(tmp
 
 def test_literal_overrides_render_numbers_and_strings() -> None:
     ov = dict(_row("table3-i0").literal)
-    assert paper.format_overrides(ov) == "process_noise_acc_m_s2 1e-05, kappa 3-L, acquisition False"
+    assert paper.format_overrides(ov) == ("process_noise_acc_m_s2 1e-05, process_noise_acc_rsw_m_s2 unset, "
+                                          "kappa 3-L, acquisition False")
     assert paper.format_overrides({"acquisition": True, "n": 3}) == "acquisition True, n 3"
 
 

@@ -69,7 +69,7 @@ class CVProcess:
         out[:, 3:6] = x[:, 3:6] + w * dt
         return out
 
-    def process_noise_cov(self, t0_s: float, t1_s: float) -> np.ndarray:
+    def process_noise_cov(self, t0_s: float, t1_s: float, x: np.ndarray | None = None) -> np.ndarray:
         return np.eye(3) * self.sigma**2
 
 

@@ -92,7 +92,7 @@ class _RW:
                            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return np.asarray(x, dtype=float).reshape(1), np.eye(1), np.eye(1)
 
-    def process_noise_cov(self, t0: float, t1: float) -> np.ndarray:
+    def process_noise_cov(self, t0: float, t1: float, x: np.ndarray | None = None) -> np.ndarray:
         return np.eye(1) * 1e-4 * (t1 - t0)
 
     def predict(self, x: np.ndarray, t: float) -> np.ndarray:

@@ -325,7 +325,7 @@ class _BumpModel:
         out[:, 0] += self.c * np.exp(-r2 / self.sigma**2)
         return out
 
-    def process_noise_cov(self, t0_s, t1_s):
+    def process_noise_cov(self, t0_s, t1_s, x=None):
         return np.eye(5)
 
     def predict(self, x, t_s):

@@ -4,7 +4,7 @@ Model contract (in addition to the UKF's, so one model object can serve both fil
 
 * process: ``propagate_with_stm(x (n,), t0_s, t1_s) -> (x1 (n,), Phi (n, n), Gamma (n, q))`` with
   ``x1 = F(x, 0)``, ``Phi = ∂F/∂x`` and ``Gamma = ∂F/∂w`` at ``w = 0`` — the *same* ``w`` (and the
-  same ``process_noise_cov(t0_s, t1_s) -> Q (q, q)``) the UKF augments with. The EKF forms the
+  same ``process_noise_cov(t0_s, t1_s, x) -> Q (q, q)``) the UKF augments with. The EKF forms the
   discrete process noise itself, ``Q_d = Γ Q Γᵀ``, so UKF and EKF share one tuning and agree exactly
   on a linear model. (A model whose w is continuous white noise can return a Γ with
   ``Γ Q Γᵀ ≈ ∫ Φ G Q_c Gᵀ Φᵀ dt``, e.g. a Cholesky factor of that integral with ``Q = I``.)
@@ -62,8 +62,8 @@ class LinearisedProcessModel(Protocol):
         """``(x1 (n,), Phi (n, n), Gamma (n, q))`` at ``w = 0``."""
         ...
 
-    def process_noise_cov(self, t0_s: float, t1_s: float) -> FloatArray:
-        """``Q`` ``(q, q)`` of the w that Gamma maps."""
+    def process_noise_cov(self, t0_s: float, t1_s: float, x: FloatArray) -> FloatArray:
+        """``Q`` ``(q, q)`` of the w that Gamma maps; ``x`` ``(n,)`` is the mean at ``t0_s``."""
         ...
 
 
@@ -107,7 +107,7 @@ class ExtendedKalmanFilter(_GatedFilter):
         x1 = np.array(x1, dtype=float).reshape(n)
         Phi = np.asarray(Phi, dtype=float)
         Gamma = np.asarray(Gamma, dtype=float)
-        Q = np.asarray(self.process.process_noise_cov(t0, t1), dtype=float)
+        Q = np.asarray(self.process.process_noise_cov(t0, t1, self._x), dtype=float)
         if Phi.shape != (n, n) or Gamma.shape != (n, Q.shape[0]):
             raise EstimationError(f"propagate_with_stm returned Phi {Phi.shape}, Gamma {Gamma.shape}; "
                                   f"expected ({n}, {n}) and ({n}, {Q.shape[0]})")

@@ -21,7 +21,12 @@ Noise model — the discrete interpretation (one draw per prediction ``t₀ → 
 * ``w_acc`` (m/s², J2000) is a **constant acceleration over [t₀, t₁]** added to the force sum, with
   covariance σ_acc² I₃ per interval (a piecewise-constant white sequence, not a continuous white noise:
   its effect is ≈ ½Δt² w on r and Δt w on v, so the effective strength follows the sampling interval,
-  as in the paper's tuning at fixed 10–40 s intervals);
+  as in the paper's tuning at fixed 10–40 s intervals).  With ``sigma_acc_rsw_m_s2 = (σ_R, σ_S, σ_W)``
+  its covariance is instead diagonal in the RSW frame of the mean state x̄ at t₀ (radial, along-track,
+  cross-track; :func:`hil.physics.orbits.rsw_matrix`): ``Mᵀ diag(σ_R², σ_S², σ_W²) M`` in J2000, so a
+  filter can say that the unmodelled acceleration differs per axis of the orbit (the along-track one,
+  which drives the semi-major axis, is much smaller after averaging over a revolution than the radial
+  and cross-track ones: ``tests/test_paper_tuning.py``).  Isotropic σ gives the same Q in either form;
 * ``w_bstar`` (m²/(kg·s)) is a **constant B* rate** over the interval: B*(τ) = B*₀ + w_bstar (τ − t₀),
   B*₁ = B*₀ + w_bstar Δt, variance σ_Ḃ*² Δt² per interval (paper: σ_w4 = 0.04 m²/kg per orbital period,
   ≈ 1e-5 m²/(kg·s));
@@ -31,9 +36,9 @@ Noise model — the discrete interpretation (one draw per prediction ``t₀ → 
   (``external_sigma_nT``, ``external_tau_s``), so e stays N(0, σ_e²) over any sampling.
 
 :meth:`OrbitProcessModel.process_noise_cov` is therefore ``diag(σ_acc² I₃, σ_Ḃ*², σ_bias² I, σ_e²)``
-independent of Δt, and the EKF's ``Γ Q Γᵀ`` uses the Γ = ∂x₁/∂w of *this* w, so UKF and EKF share one
-tuning.  (A gap in the data gives one draw for the whole gap: the acceleration noise then acts over
-the longer Δt, the bias walk gets a single increment.)
+(its first block rotated as above in the RSW form) independent of Δt, and the EKF's ``Γ Q Γᵀ`` uses
+the Γ = ∂x₁/∂w of *this* w, so UKF and EKF share one tuning.  (A gap in the data gives one draw for the
+whole gap: the acceleration noise then acts over the longer Δt, the bias walk gets a single increment.)
 
 B* bounds: the B* *state* is never altered here; the force evaluation uses ``clip(B*, lo, hi)``
 (``bstar_bounds``), so a sigma point with a negative B* feels no "anti-drag", and ∂a/∂B* = 0 outside
@@ -76,6 +81,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -102,6 +108,7 @@ from hil.physics.gravity import (
     derivative_coefficients,
     recursion_tables,
 )
+from hil.physics.orbits import rsw_matrix
 from hil.physics.time import Time
 
 __all__ = [
@@ -639,7 +646,11 @@ class OrbitProcessModel:
     step_s:
         Largest RK4 step, s (scenario ``filter.integrator_step_s``, default 6 s).
     sigma_acc_m_s2, sigma_bstar_rate, sigma_bias_nT:
-        1σ of w_acc (m/s²), of the B* rate (m²/(kg·s)) and of the bias increment per prediction (nT).
+        1σ of w_acc (m/s², per J2000 axis), of the B* rate (m²/(kg·s)) and of the bias increment per
+        prediction (nT).
+    sigma_acc_rsw_m_s2:
+        ``(σ_R, σ_S, σ_W)`` m/s²: w_acc per axis of the mean state's RSW frame instead (replaces
+        ``sigma_acc_m_s2``); ``None`` (default) = isotropic.
     bstar_bounds:
         ``(lo, hi)`` m²/kg: B* used by the force is ``clip(B*, lo, hi)``.
     """
@@ -647,7 +658,8 @@ class OrbitProcessModel:
     def __init__(self, force: ForceModel, env: Environment | EnvironmentCache, layout: StateLayout, *,
                  step_s: float = DEFAULT_STEP_S, sigma_acc_m_s2: float = 1e-5, sigma_bstar_rate: float = 1e-5,
                  sigma_bias_nT: float = 0.1, bstar_bounds: tuple[float, float] = (0.0, 1.0),
-                 external_sigma_nT: float = 20.0, external_tau_s: float = 6.0 * 3600.0) -> None:
+                 external_sigma_nT: float = 20.0, external_tau_s: float = 6.0 * 3600.0,
+                 sigma_acc_rsw_m_s2: Sequence[float] | None = None) -> None:
         if not (step_s > 0.0 and math.isfinite(step_s)):
             raise ConfigError(f"integrator step must be positive and finite, got {step_s!r}",
                               key="filter.integrator_step_s")
@@ -669,6 +681,10 @@ class OrbitProcessModel:
                           ("sigma_bias_nT", sigma_bias_nT), ("external_sigma_nT", external_sigma_nT)):
             if not (val >= 0.0 and math.isfinite(val)):
                 raise ConfigError(f"{name} must be ≥ 0 and finite, got {val!r}")
+        rsw = None if sigma_acc_rsw_m_s2 is None else np.array(sigma_acc_rsw_m_s2, dtype=np.float64)
+        if rsw is not None and not (rsw.shape == (3,) and np.all(rsw >= 0.0) and np.all(np.isfinite(rsw))):
+            raise ConfigError(f"sigma_acc_rsw_m_s2 must be 3 values ≥ 0 and finite, got "
+                              f"{sigma_acc_rsw_m_s2!r}", key="filter.process_noise_acc_rsw_m_s2")
         if not (external_tau_s > 0.0 and math.isfinite(external_tau_s)):
             raise ConfigError(f"external_tau_s must be positive and finite, got {external_tau_s!r}",
                               key="filter.external_field_tau_h")
@@ -679,6 +695,7 @@ class OrbitProcessModel:
         self.layout = layout
         self.step_s = float(step_s)
         self.sigma_acc_m_s2 = float(sigma_acc_m_s2)
+        self.sigma_acc_rsw_m_s2 = None if rsw is None else tuple(float(v) for v in rsw)
         self.sigma_bstar_rate = float(sigma_bstar_rate)
         self.sigma_bias_nT = float(sigma_bias_nT)
         self.bstar_bounds = (lo, hi)
@@ -745,13 +762,25 @@ class OrbitProcessModel:
             raise EstimationError(f"state has shape {x.shape}, expected {'(N, ' if ndim == 2 else '('}{n})")
 
     # ------------------------------------------------------------------ contract
-    def process_noise_cov(self, t0_s: float, t1_s: float) -> FloatArray:
+    def process_noise_cov(self, t0_s: float, t1_s: float, x: ArrayLike | None = None) -> FloatArray:
         """``Q = diag(σ_acc² I₃, σ_Ḃ*², σ_bias² I, σ_e²)`` (q, q) of the w of :meth:`propagate` (any Δt).
 
-        See the module docstring for the discrete meaning of each w.  Read-only; the same array every
-        call (the UKF caches its square root on it).
+        ``x`` (n,) is the mean state at ``t0_s``; only the RSW form (``sigma_acc_rsw_m_s2``) reads it:
+        the acceleration block is then ``Mᵀ diag(σ_R², σ_S², σ_W²) M``, M = RSW matrix of x's r, v.
+        See the module docstring for the discrete meaning of each w.  Read-only; without the RSW form
+        the same array every call (the UKF caches its square root on it).
         """
-        return self._Q
+        if self.sigma_acc_rsw_m_s2 is None:
+            return self._Q
+        if x is None:
+            raise EstimationError("process noise in the RSW frame needs the mean state x at t0")
+        xa = np.asarray(x, dtype=np.float64)
+        self._check_x(xa, 1)
+        M = rsw_matrix(xa[0:3], xa[3:6])
+        Q = self._Q.copy()
+        Q[0:3, 0:3] = (M.T * np.square(self.sigma_acc_rsw_m_s2)) @ M
+        Q.setflags(write=False)
+        return Q
 
     def propagate(self, x: ArrayLike, w: ArrayLike, t0_s: float, t1_s: float) -> FloatArray:
         """All states at once: ``x`` (N, n) with noise ``w`` (N, q) from ``t0_s`` to ``t1_s`` → (N, n).

@@ -184,6 +184,7 @@ def build_filter(scenario: Scenario, *, field_nmax: int | None = None) -> Filter
                                     f.estimate_external_field)
     process = OrbitProcessModel(force, cache, layout, step_s=f.integrator_step_s,
                                 sigma_acc_m_s2=f.process_noise_acc_m_s2,
+                                sigma_acc_rsw_m_s2=f.process_noise_acc_rsw_m_s2,
                                 sigma_bstar_rate=f.process_noise_bstar, sigma_bias_nT=f.process_noise_bias_nT,
                                 bstar_bounds=f.bstar_bounds, external_sigma_nT=f.external_field_sigma_nT,
                                 external_tau_s=f.external_field_tau_h * 3600.0)

@@ -6,8 +6,8 @@ Design (the layer knows nothing of orbits; models are passed in):
   serialisable to a dict of lists so a service can resume from it.
 * Process model (duck-typed, :class:`ProcessModel`): ``propagate(x (N, n), w (N, q), t0_s, t1_s)
   -> (N, n)`` moves *all* sigma points in one call, with ``w`` the process-noise part of the augmented
-  sigma points (held over the interval as the model defines it), and ``process_noise_cov(t0_s, t1_s)
-  -> Q (q, q)``, the covariance of that w for this interval.
+  sigma points (held over the interval as the model defines it), and ``process_noise_cov(t0_s, t1_s, x)
+  -> Q (q, q)``, the covariance of that w for this interval (``x`` the mean at ``t0_s``).
 * Measurement model (:class:`MeasurementModel`): ``predict(x (N, n), t_s) -> (N, m)`` and
   ``measurement_noise_cov(t_s) -> R (m, m)``. Measurement noise is additive (not augmented).
 
@@ -121,8 +121,9 @@ class ProcessModel(Protocol):
         """All sigma points at once: ``x`` ``(N, n)``, ``w`` ``(N, q)`` → ``(N, n)`` at ``t1_s``."""
         ...
 
-    def process_noise_cov(self, t0_s: float, t1_s: float) -> FloatArray:
-        """Covariance ``Q`` ``(q, q)`` of the ``w`` fed to :meth:`propagate` over ``[t0_s, t1_s]``."""
+    def process_noise_cov(self, t0_s: float, t1_s: float, x: FloatArray) -> FloatArray:
+        """Covariance ``Q`` ``(q, q)`` of the ``w`` fed to :meth:`propagate` over ``[t0_s, t1_s]``;
+        ``x`` ``(n,)`` is the mean at ``t0_s`` (for a noise defined in a frame that moves with it)."""
         ...
 
 
@@ -572,7 +573,7 @@ class UnscentedKalmanFilter(_GatedFilter):
 
         class RW:
             def propagate(self, x, w, t0, t1): return x + w
-            def process_noise_cov(self, t0, t1): return np.eye(1) * (t1 - t0)
+            def process_noise_cov(self, t0, t1, x): return np.eye(1) * (t1 - t0)
             def predict(self, x, t): return x
             def measurement_noise_cov(self, t): return np.eye(1)
         f = UnscentedKalmanFilter(RW(), RW(), FilterState(0.0, [0.0], [[1.0]]))
@@ -656,7 +657,7 @@ class UnscentedKalmanFilter(_GatedFilter):
         t0, t1 = self._t, float(t1_s)
         x = self._x
         n = x.shape[0]
-        Sq = self._sqrt_q(np.asarray(self.process.process_noise_cov(t0, t1), dtype=float))
+        Sq = self._sqrt_q(np.asarray(self.process.process_noise_cov(t0, t1, x), dtype=float))
         q = Sq.shape[0]
         L = n + q
         wts = self.weights(L)
