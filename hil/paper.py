@@ -1114,8 +1114,8 @@ def render_markdown(res: dict[str, Any]) -> str:
     if lit:
         L += ["## Tables 2–4 with the paper's literal tuning (paper regime; reported, not judged)", "",
               "The scenario files use P0 = 100 km / 100 m/s (Tables 2 and 4; the paper: 30 km / 30 m/s) and "
-              "σ_w = the per-axis RMS of the gravity Case E leaves out (the paper: 1e-5 m/s²); the reasons "
-              "are in each file's header; Table 3 also runs in acquisition mode with underweighting. "
+              "σ_w per RSW axis from the gravity Case E leaves out (the paper: isotropic 1e-5 m/s²); the "
+              "reasons are in each file's header; Table 3 also runs in acquisition mode with underweighting. "
               "These runs put the paper's values back on the same recordings (and Table 3's acquisition "
               "mode off).", "",
               "| row | paper avg (max) | literal: overrides | literal avg | literal max | σ_pos "

@@ -106,6 +106,16 @@ def test_magsat_example() -> None:
     assert f.L + f.acquisition_kappa > 0 and f.acquisition_kappa >= 0.0  # positive weights while acquiring
 
 
+def test_rsw_process_noise_round_trips_and_defaults_to_isotropic() -> None:
+    assert parse_scenario(minimal()).filter.process_noise_acc_rsw_m_s2 is None
+    s = parse_scenario(minimal(filter={"process_noise_acc_rsw_m_s2": [1e-4, 2e-6, 5e-5]}))
+    assert s.filter.process_noise_acc_rsw_m_s2 == (1e-4, 2e-6, 5e-5)
+    assert parse_scenario(s.to_toml()) == s and "process_noise_acc_rsw_m_s2 = [" in s.to_toml()
+    assert "process_noise_acc_rsw_m_s2" not in parse_scenario(minimal()).to_toml()
+    exc = config_error(minimal(filter={"process_noise_acc_rsw_m_s2": [1e-5, -1e-6, 1e-5]}))
+    assert exc.key == "filter.process_noise_acc_rsw_m_s2[1]" and "must be in [0, 1]" in str(exc)
+
+
 @pytest.mark.parametrize("path", [TABLE2, MAGSAT], ids=["table2", "magsat"])
 def test_round_trip(path: Path) -> None:
     s = load_scenario(path)
@@ -284,6 +294,8 @@ def test_bad_enum_names_allowed_values(table: str, key: str, value: str, allowed
         ("filter", "acquisition", 1, "expected true or false"),
         ("filter", "dynamics", 5, "allowed A, B, C, D, E"),
         ("filter", "kappa", {"a": 1}, "expected a value, not a table"),
+        ("filter", "process_noise_acc_rsw_m_s2", 1e-5, "expected a list of 3 numbers"),
+        ("filter", "process_noise_acc_rsw_m_s2", [1e-5, 1e-6], "expected a list of 3 numbers"),
     ],
 )
 def test_wrong_type(table: str, key: str, value: Any, expect: str) -> None:
