@@ -212,9 +212,10 @@ def test_literal_tuning_runs_ride_on_the_row_recording() -> None:
         assert (a.filter.sigma_position_km, a.filter.process_noise_acc_m_s2) == (30.0, 1e-5)
         da, db = a.to_dict()["filter"], b.to_dict()["filter"]
         changed = {k for k in da.keys() | db.keys() if da.get(k) != db.get(k)}
-        # the row's σ_w is per RSW axis (its isotropic key then left at the paper's default); the paper's isotropic
+        # the row's σ_w is per RSW axis (its isotropic key left at the default); the paper's is isotropic
         assert b.filter.process_noise_acc_rsw_m_s2 is not None and a.filter.process_noise_acc_rsw_m_s2 is None
-        assert changed == {"sigma_position_km", "sigma_velocity_m_s", "process_noise_acc_rsw_m_s2", "kappa"}
+        assert changed == {"sigma_position_km", "sigma_velocity_m_s", "process_noise_acc_rsw_m_s2",
+                           "kappa"}
     jobs = paper.plan_jobs([row], [1], ["paper"], "/nonexistent", fig_cases=False, smoother=False,
                            literal=False, bound=False)
     assert [r.kind for r in jobs[0].runs] == ["row"]
