@@ -4,7 +4,9 @@
 #   .ci/vm/run-stage.sh [pytest args]         e.g.  .ci/vm/run-stage.sh -k canplayer -x
 #
 # Environment: HIL_VM_VENV (default .venv; must hold the package and virtme-ng: .ci/vm/setup.sh),
-#              HIL_VM_TIMEOUT_S (default 900: the whole stage, boot included),
+#              HIL_VM_TIMEOUT_S (default 1800: the whole stage, boot included; qemu runs without KVM,
+#              so the time follows the host CPU: 359 s in all on a Xeon, 792 s of pytest alone on an
+#              AMD EPYC where 900 s cut the guest off after its tests had passed),
 #              HIL_VM_CPUS (2), HIL_VM_MEMORY (2G).
 #
 # The guest sees this machine's root filesystem read-only over 9p; --rwdir makes /tmp and the repo
@@ -21,7 +23,7 @@ REPO=$(pwd -P)
 
 VENV=${HIL_VM_VENV:-.venv}
 VENV=$(cd "$VENV" 2>/dev/null && pwd -P) || die "venv '${HIL_VM_VENV:-.venv}' not found: run .ci/vm/setup.sh first"
-TIMEOUT_S=${HIL_VM_TIMEOUT_S:-900}
+TIMEOUT_S=${HIL_VM_TIMEOUT_S:-1800}
 CPUS=${HIL_VM_CPUS:-2}
 MEMORY=${HIL_VM_MEMORY:-2G}
 
