@@ -108,6 +108,7 @@ from hil.physics.gravity import (
     derivative_coefficients,
     recursion_tables,
 )
+from hil.physics.orbits import rsw_matrix
 from hil.physics.time import Time
 
 __all__ = [
@@ -628,18 +629,6 @@ def _deriv_and_jacobian(x, nd, has_b, ms, suns, moons, g1, g2, ta, tb, tsect, hp
 # --------------------------------------------------------------------------------------------------
 
 
-def _rsw_rows(rx: float, ry: float, rz: float, vx: float, vy: float, vz: float) -> FloatArray:
-    """:func:`hil.physics.orbits.rsw_matrix` of one state in scalar arithmetic (rows R, S, W), ~50× faster
-    for a single (3,) pair than the array version (``np.cross`` on tiny arrays dominates there); it runs
-    once per prediction when the process noise is given per RSW axis."""
-    rn = math.sqrt(rx * rx + ry * ry + rz * rz)
-    ux, uy, uz = rx / rn, ry / rn, rz / rn
-    wx, wy, wz = ry * vz - rz * vy, rz * vx - rx * vz, rx * vy - ry * vx
-    wn = math.sqrt(wx * wx + wy * wy + wz * wz)
-    wx, wy, wz = wx / wn, wy / wn, wz / wn
-    return np.array([[ux, uy, uz], [wy * uz - wz * uy, wz * ux - wx * uz, wx * uy - wy * ux], [wx, wy, wz]])
-
-
 class OrbitProcessModel:
     """Process model of the orbit filters (UKF and EKF contracts; module docstring for the equations).
 
@@ -787,7 +776,7 @@ class OrbitProcessModel:
             raise EstimationError("process noise in the RSW frame needs the mean state x at t0")
         xa = np.asarray(x, dtype=np.float64)
         self._check_x(xa, 1)
-        M = _rsw_rows(*(float(c) for c in xa[0:6]))
+        M = rsw_matrix(xa[0:3], xa[3:6])
         Q = self._Q.copy()
         Q[0:3, 0:3] = (M.T * np.square(self.sigma_acc_rsw_m_s2)) @ M
         Q.setflags(write=False)

@@ -6,6 +6,8 @@ outputs (in magnav-hil that is J2000).  Angles in radians unless the name says `
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -79,15 +81,27 @@ def cartesian_to_kepler(r_m: ArrayLike, v_m_s: ArrayLike, gm_m3_s2: float) -> di
             "argp_rad": argp % (2 * np.pi), "nu_rad": nu % (2 * np.pi)}
 
 
+def _rsw_one(rx: float, ry: float, rz: float, vx: float, vy: float, vz: float) -> NDArray[np.float64]:
+    rn = math.sqrt(rx * rx + ry * ry + rz * rz)
+    ux, uy, uz = rx / rn, ry / rn, rz / rn
+    wx, wy, wz = ry * vz - rz * vy, rz * vx - rx * vz, rx * vy - ry * vx
+    wn = math.sqrt(wx * wx + wy * wy + wz * wz)
+    wx, wy, wz = wx / wn, wy / wn, wz / wn
+    return np.array([[ux, uy, uz], [wy * uz - wz * uy, wz * ux - wx * uz, wx * uy - wy * ux], [wx, wy, wz]])
+
+
 def rsw_matrix(r_m: ArrayLike, v_m_s: ArrayLike) -> NDArray[np.float64]:
     """Rotation from the inertial frame into the RSW (radial, along-track, cross-track) frame.
 
     R = r/|r|, W = (r × v)/|r × v|, S = W × R.  Rows of the returned (…, 3, 3) matrix are R, S, W, so
     ``M @ dr`` gives (radial, along, cross) components of an inertial vector ``dr``.
-    Accepts (3,) or (N, 3) inputs.
+    Accepts (3,) or (N, 3) inputs.  A single state is done in scalar arithmetic (``np.cross`` on (3,)
+    arrays costs ~50× more; the filter calls this once per prediction with RSW process noise).
     """
     r = np.asarray(r_m, dtype=float)
     v = np.asarray(v_m_s, dtype=float)
+    if r.shape == (3,) and v.shape == (3,):
+        return _rsw_one(*(float(c) for c in r), *(float(c) for c in v))
     rh = r / np.linalg.norm(r, axis=-1, keepdims=True)
     w = np.cross(r, v)
     wh = w / np.linalg.norm(w, axis=-1, keepdims=True)
