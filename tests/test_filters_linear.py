@@ -306,3 +306,95 @@ def test_state_constraint_is_applied_and_flagged() -> None:
     f = _make("ukf", H_XY, x0, state_constraint=clamp, gate=GateConfig(enabled=False))
     res = f.step(ys[0], t[0])
     assert res.constrained and np.all(np.abs(f.x[2:]) <= 1.0)
+
+
+class _RandomWalk:
+    """x_{k+1} = x_k + w_k, w ~ N(0, q) per step (unit steps, arbitrary units)."""
+
+    def __init__(self, q: float) -> None:
+        self.q = q
+
+    def propagate(self, x, w, t0_s, t1_s):
+        return x + w
+
+    def process_noise_cov(self, t0_s, t1_s, x=None):
+        return np.array([[self.q]])
+
+
+class _Drift(ConstantVelocity):
+    """Constant velocity in 1-D, no process noise at all: perfect dynamics."""
+
+    def propagate(self, x, w, t0_s, t1_s):
+        return x @ np.array([[1.0, t1_s - t0_s], [0.0, 1.0]]).T
+
+    def process_noise_cov(self, t0_s, t1_s, x=None):
+        return np.zeros((1, 1))
+
+
+@pytest.mark.parametrize("q_over_r", [1e-4, 1e-2, 1.0])
+def test_smoother_gain_with_process_noise_is_at_most_root_two(q_over_r: float) -> None:
+    """In a steady state with process noise the smoother cannot halve the filter's σ.
+
+    Scalar random walk, r = 1: the filter's posterior P solves P² + qP − qr = 0, the smoother gain is
+    C = P / (P + q), and the RTS recursion's fixed point is P_s = P / (1 + C) ≥ P / 2 (C < 1).  So the
+    σ ratio is 1/√(1 + C) ≥ 1/√2 ≈ 0.71 however small q is; it only tends to 1/√2 as q/r → 0.  (What
+    ``hil paper``'s smoother row measures: σ ratio 0.68 on Table 2 at 600 km, a 6-state orbit whose
+    observability varies around the revolution, with process noise for the gravity Case E leaves out.)
+    """
+    q, r, n = q_over_r, 1.0, 3000
+    rng = np.random.default_rng(7)
+    ys = np.cumsum(rng.normal(0.0, np.sqrt(q), n)) + rng.normal(0.0, 1.0, n)
+    meas = Position(np.array([[1.0]]))
+    meas.R = np.array([[r]])
+    f = UnscentedKalmanFilter(_RandomWalk(q), meas, FilterState(0.0, np.zeros(1), np.array([[100.0]])),
+                              gate=GateConfig(enabled=False), kappa=0.0, record_history=True)
+    for k, y in enumerate(ys, 1):
+        f.step(np.array([y]), float(k))
+    hist = f.history()
+    track = UnscentedRTSSmoother().smooth(hist)
+    p_ss = (-q + np.sqrt(q * q + 4.0 * q * r)) / 2.0
+    c = p_ss / (p_ss + q)
+    mid = n // 2
+    p_filter = float(hist.final.P[0, 0])  # the steady state, reached long before the end
+    assert p_filter == pytest.approx(p_ss, rel=1e-9)
+    ratio = float(np.sqrt(track.P[mid, 0, 0] / p_filter))
+    assert ratio == pytest.approx(1.0 / np.sqrt(1.0 + c), rel=1e-9)
+    assert ratio > 1.0 / np.sqrt(2.0)
+
+
+def test_smoother_halves_the_filter_only_without_process_noise() -> None:
+    """With perfect dynamics the filter is never in a steady state and the smoother gains more.
+
+    A 1-D drift p(t) = p0 + v t, unit noise every unit of time over T = 480 (think 48 h at 6 min), no
+    process noise.  The filter at t has fitted a line to [0, t] and sits at its end (variance ≈ 4 / N_t),
+    the smoother has fitted all of [0, T] (≈ (1 + 12 (t − T/2)² / T²) / N_T).  Over the window 200–480
+    (20–48 h) their σ ratio averages √(t (1 + 12 (t − T/2)² / T²) / (4 T)) ≈ 0.57: even perfect
+    dynamics leave a drift-dominated error above the 0.5 the issue asks of the orbit smoother, and with
+    process noise the ratio is ≥ 1/√2 (test above).
+    """
+    n = 480
+    t = np.arange(1.0, n + 1.0)
+    rng = np.random.default_rng(3)
+    ys = 10.0 + 0.05 * t + rng.normal(0.0, 1.0, n)
+    meas = Position(np.array([[1.0, 0.0]]))
+    meas.R = np.eye(1)
+    f = UnscentedKalmanFilter(_Drift(), meas, FilterState(0.0, np.zeros(2), np.diag([1e8, 1e4])),
+                              gate=GateConfig(enabled=False), kappa=0.0, record_history=True)
+    sig_f = []
+    for tk, y in zip(t, ys, strict=True):
+        f.step(np.array([y]), float(tk))
+        sig_f.append(np.sqrt(f.P[0, 0]))
+    track = UnscentedRTSSmoother().smooth(f.history())
+    sig_s = np.sqrt(track.P[1:, 0, 0])
+    # the same from least squares (a nearly diffuse prior): var p̂(s) = h(s)ᵀ (XᵀX)⁻¹ h(s)
+    X = np.stack([np.ones(n), t], axis=1)
+    ls_s = np.sqrt(np.einsum("ni,ij,nj->n", X, np.linalg.inv(X.T @ X), X))
+    ls_f = np.array([np.sqrt(X[k] @ np.linalg.inv(X[:k + 1].T @ X[:k + 1]) @ X[k]) for k in range(10, n)])
+    np.testing.assert_allclose(sig_s, ls_s, rtol=1e-4)
+    np.testing.assert_allclose(sig_f[10:], ls_f, rtol=1e-4)
+    w = t >= 200.0
+    ratio = float(np.mean(sig_s[w] / np.asarray(sig_f)[w]))
+    tc = np.linspace(200.0, 480.0, 2801)
+    continuum = float(np.mean(np.sqrt(tc * (1.0 + 12.0 * (tc - n / 2) ** 2 / n**2) / (4.0 * n))))
+    assert ratio == pytest.approx(continuum, rel=0.02)  # N = 480 samples: O(1/N) from the continuum
+    assert 0.5 < ratio < 0.6
