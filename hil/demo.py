@@ -18,9 +18,11 @@ What it does, as separate processes (the same commands a user would start by han
    state, health, liveliness) and draws a progress bar from the states it receives;
 4. starts ``firmware-sim play`` on the recording's ``frames.log`` at ``--speed`` (default: what gives
    :data:`TARGET_FRAMES_PER_S` frames/s — 4,800× for the 12 s MAGSAT-like recording, 72,005 frames in
-   about 36 s; the service keeps up with margin: about 800 samples/s = 4,000 frames/s here);
-5. when the replay has ended the service stops by itself after 3 s without frames (finishing the MCAP
-   and the .rrd); then the summary: errors against the recording's ``truth.csv`` (``hil review`` of
+   about 36 s; a Xeon host keeps up with margin, about 800 samples/s = 4,000 frames/s);
+5. when the replay has ended the service works off what its receive queue still holds (on a slow host
+   the replay outruns the filter: on a 2-core AMD EPYC up to 21,000 frames waited, 12 s, none lost)
+   and stops by itself 3 s after the last frame (finishing the MCAP and the .rrd); then the summary:
+   errors against the recording's ``truth.csv`` (``hil review`` of
    the MCAP: RSS mean/max over 20–48 h — the window clipped to the data for a shorter replay — and at
    the end, the time to 5 km), frames sent and received, samples, rejects by reason, states received
    over zenoh, latencies, wall times, and the paths of the MCAP and the .rrd.
@@ -55,7 +57,8 @@ from hil.errors import ConfigError, HilError, TransportError
 __all__ = ["DEFAULT_RECORDING", "TARGET_FRAMES_PER_S", "DemoResult", "auto_speed", "demo", "free_tcp_port",
            "free_udp_port", "private_group", "register", "run", "truncate_log"]
 
-#: Replay rate the default ``--speed`` aims at [frames/s] (service capacity here: ~4,000 frames/s).
+#: Replay rate the default ``--speed`` aims at [frames/s] (service capacity: ~4,000 frames/s on a Xeon,
+#: ~1,200–1,900 on a 2-core AMD EPYC, where a backlog waits in the service's receive queue).
 TARGET_FRAMES_PER_S = 2000.0
 #: How long the service waits for more frames after the replay before it finishes its files [s].
 IDLE_EXIT_S = 3.0
@@ -410,10 +413,14 @@ def demo(recording: Path = DEFAULT_RECORDING, *, out_dir: Path | None = None, sp
             raise TransportError(f"firmware-sim play exited {player.proc.returncode}; {player.log_path}:\n"
                                  f"{player.tail()}")
         player.stop()
-        t_wait = time.monotonic()
+        # the service may still be working off a backlog (frames wait in its receive queue when the
+        # replay outruns the filter): wait while states keep coming, give up after 60 s without one
+        t_progress, n_seen = time.monotonic(), board.n_states
         while service.running():
             bar.draw(board, "finishing")
-            if time.monotonic() - t_wait > 60.0 + IDLE_EXIT_S:
+            if board.n_states != n_seen:
+                t_progress, n_seen = time.monotonic(), board.n_states
+            if time.monotonic() - t_progress > 60.0 + IDLE_EXIT_S:
                 problems.append("the service did not stop by itself after the replay; stopped with SIGINT")
                 break
             time.sleep(0.2)

@@ -5,9 +5,9 @@
               [--zenoh-listen E] [--zenoh-connect E] [--zenoh-config F] [--no-zenoh]
               [--resume RUN.mcap] [--snapshot-every N] [--idle-exit S] [--quiet]
 
-Data flow (one process, one asyncio event loop, no thread of ours)::
+Data flow (one process: one asyncio event loop, plus the thread that drains the bus)::
 
-    can.Bus ─ Notifier(loop) ─▶ CanSource (hil.io.can_source) ─▶ [ResumeGate] ─▶ Pipeline.on_frame
+    can.Bus ─ receive thread ─▶ CanSource (hil.io.can_source) ─▶ [ResumeGate] ─▶ Pipeline.on_frame
         │                                                                       (the codec validates
         │                                                                        and assembles samples)
         ▼
@@ -21,8 +21,9 @@ tags, never on the receive clock.
 
 Start-up order, so that "ready" means ready: scenario → filter → **warm-up** (a throw-away filter of
 the same scenario takes two steps, so numba's kernels are compiled or loaded from cache *before*
-any frame can arrive: a compile while frames arrive would overflow the socket's receive buffer) →
-MCAP / Rerun files → CAN bus and its Notifier → zenoh session, publishers, queryable and the
+any frame can arrive: a compile while frames arrive would hold the first samples back by up to a
+minute, and pile up a backlog of that length) →
+MCAP / Rerun files → CAN bus and its receive thread → zenoh session, publishers, queryable and the
 liveliness token ``hil/<spacecraft>/alive`` → the line ``hil serve: ready ...`` on stderr.
 
 Defaults (decided here, documented in the README):
@@ -244,8 +245,9 @@ def enlarge_rx_buffer(bus: Any, n_bytes: int = RX_BUFFER_BYTES) -> int | None:
     [bytes] (``getsockopt``), or None when the bus has no socket we know (e.g. ``virtual``).
 
     Socketcan buses expose ``bus.socket``; udp_multicast keeps its socket at ``bus._multicast._socket``
-    (python-can 4.x).  Frames wait there while the event loop runs the filter, so the buffer bounds
-    the longest stall the service survives without losing frames.
+    (python-can 4.x).  Frames wait there only until the receive thread of
+    :class:`~hil.io.can_source.CanSource` takes them (it drains the socket while the filter runs), so the
+    buffer bounds a stall of that thread, e.g. a long GIL-holding call, not of the filter.
     """
     import socket as _socket
 
@@ -414,6 +416,8 @@ class ServeResult:
     latency_ms: dict[str, float] = field(default_factory=dict)
     zenoh: dict[str, Any] = field(default_factory=dict)
     resumed_from: Path | None = None
+    #: the receive queue (:meth:`hil.io.can_source.CanSource.stats`): ``backlog_max``, ``n_dropped``
+    receive: dict[str, Any] = field(default_factory=dict)
 
 
 # ------------------------------------------------------------------------------------ service
@@ -720,7 +724,8 @@ class Service:
                            self._warm_s, None if self.mcap is None else self.mcap.path,
                            None if self.rrd is None else self.rrd.path,
                            0 if self.recorder is None else self.recorder.n_written, pipe.last_state,
-                           dict(h.latency_total_ms), zs, self.opts.resume)
+                           dict(h.latency_total_ms), zs, self.opts.resume,
+                           self.source.stats() if self.source is not None else {})
 
 
 def serve(opts: ServeOptions, *, stderr: TextIO | None = None) -> ServeResult:
@@ -853,6 +858,11 @@ def _summary_lines(res: ServeResult) -> list[str]:
                + (f"  ({', '.join(f'{k} {v}' for k, v in sorted(rej.items()))})" if rej else ""))
     gate = res.gate_rejects
     out.append(line("gate rejections", sum(gate.values()) if gate else 0))
+    rx = res.receive
+    if rx:
+        out.append(line("receive queue", f"backlog max {rx.get('backlog_max', 0)} frames, longest wait "
+                                         f"{rx.get('wait_max_s', 0.0):.2f} s, "
+                                         f"dropped {rx.get('n_dropped', 0)}"))
     lat = res.latency_ms
     if lat.get("n"):
         out.append(line("latency (ms)", f"p50 {lat['p50']:.2f}  p99 {lat['p99']:.2f}  max {lat['max']:.2f} "

@@ -163,7 +163,7 @@ def test_close_ends_iteration_and_shuts_the_bus_down() -> None:
     dt, src = asyncio.run(main())
     assert dt < 2.0
     assert src.bus._is_shutdown
-    assert src._notifier is not None and src._notifier.stopped
+    assert src._thread is not None and not src._thread.is_alive()
 
 
 def test_borrowed_bus_is_left_open_and_queued_frames_are_delivered_before_the_end() -> None:
@@ -174,11 +174,17 @@ def test_borrowed_bus_is_left_open_and_queued_frames_are_delivered_before_the_en
     async def main() -> list[RxFrame]:
         src = CanSource(bus)
         src.start()
+        with pytest.raises(TransportError, match="another CanSource"):  # one reader per bus
+            CanSource(bus).start()
         for i in range(5):
             tx.send(can.Message(arbitration_id=0x100 + i, data=bytes(8), is_extended_id=False))
         await asyncio.sleep(0.3)  # let them reach the queue
         src.close()
-        return [f async for f in src]
+        got = [f async for f in src]
+        again = CanSource(bus)  # closed: the bus may be read again
+        again.start()
+        again.close()
+        return got
 
     try:
         got = asyncio.run(main())
@@ -236,6 +242,59 @@ def test_udp_multicast_across_processes_with_the_player(tmp_path: Path) -> None:
     assert (np.diff(t) >= 0).all()
     assert np.median(np.diff(starts)) == pytest.approx(1.0 / 200, abs=2e-3)
     assert abs(t[-1] - time.time()) < 30.0
+
+
+def test_a_consumer_slower_than_the_bus_loses_nothing(tmp_path: Path) -> None:
+    """The event loop also runs the filter: frames that arrive while it is busy must wait in the
+    source's queue, not in the kernel's receive buffer, which overflows silently.
+
+    The player sends 3,000 frames at up to 2,000 frames/s; the consumer holds the loop 2 ms per frame
+    (a filter taking 500 frames/s), so when the replay ends most frames are still to be taken.  The
+    socket's buffer is cut to 64 KiB (a few hundred datagrams).  A source that read one frame per pass
+    of the loop, and only when its queue was empty (python-can's ``Notifier(loop=...)``, used until
+    session 6), lost most of them here.
+    """
+    from hil.serve import enlarge_rx_buffer
+
+    n = 3000
+    ss = samples(n // 5, dt_s=1.0)
+    log = tmp_path / "frames.log"
+    write_log(log, encode_stream(ss))
+    group = f"ff15:7079:7468:6f6e:6465:6d6f:{random.randrange(1, 0xFFFF):x}:{random.randrange(1, 0xFFFF):x}"
+    port = free_udp_port()
+
+    async def main() -> tuple[list[RxFrame], str, dict]:
+        async with CanSource(can_bus_config("udp_multicast", group, port=port)) as src:
+            assert enlarge_rx_buffer(src.bus, 1 << 16) is not None
+            proc = await asyncio.create_subprocess_exec(
+                sys.executable, "-c", SENDER, str(log), group, str(port), "400",
+                stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT,
+                env=dict(os.environ, PYTHONUNBUFFERED="1"))
+            got: list[RxFrame] = []
+            try:
+                deadline = time.monotonic() + 60.0
+                while len(got) < n and time.monotonic() < deadline:
+                    f = await src.recv(3.0)
+                    if f is None:
+                        break  # quiet for 3 s: whatever was lost is lost
+                    got.append(f)
+                    t_busy = time.perf_counter()
+                    while time.perf_counter() - t_busy < 2e-3:  # the "filter", holding the loop
+                        pass
+                out, err = await asyncio.wait_for(proc.communicate(), 30.0)
+            finally:
+                if proc.returncode is None:
+                    proc.kill()
+                    await proc.wait()
+            return got, out.decode() + err.decode(), src.stats()
+
+    got, text, st = asyncio.run(main())
+    assert text.strip() == str(n), text
+    assert len(got) == n, f"{n - len(got)} frames lost; {st}"
+    assert st["n_dropped"] == 0 and st["backlog_max"] > 1000  # the backlog was real, and it waited here
+    asm = SampleAssembler(timeout_s=None)
+    events = [e for f in got for e in asm.push(f.arbitration_id, f.data, f.dlc, f.t_rx)]
+    assert asm.n_rejects == 0 and sum(isinstance(e, MagSample) for e in events) == n // 5
 
 
 # ------------------------------------------------------------------ configuration

@@ -2,14 +2,26 @@
 
 Data flow::
 
-    can.Bus ──(loop.add_reader on the bus fd, or a reader thread for buses without one)──►
-    can.Notifier(bus, [reader], loop=loop) ──► can.AsyncBufferedReader (an asyncio.Queue) ──►
+    can.Bus ──(loop.add_reader on the bus fd: drain what is waiting; or a receive thread for buses
+              without one)──► _Reader (an asyncio.Queue in user space) ──►
     ``async for frame in source`` ──► ``pipeline.on_frame(frame.t_rx, frame.arbitration_id, frame.data)``
 
-Socketcan and udp_multicast expose a file descriptor, so the Notifier reads them from the event
-loop itself (no thread); ``virtual`` has none, so python-can starts one reader thread per bus
-(``timeout`` 0.1 s here so that :meth:`CanSource.close` returns quickly).  There is one Notifier
-per bus (python-can refuses a second).
+The event loop also runs the filter, so the receive path must never wait for it.  Socketcan and
+udp_multicast expose a file descriptor: whenever the loop comes round, one callback reads *every*
+frame waiting on the socket (``bus.recv(0)`` until empty, :data:`_RX_BATCH` at a time) into the
+queue, and the consumer yields to the loop every :data:`_YIELD_EVERY` frames even while a backlog is
+queued.  So the kernel's receive buffer (8 MiB asked, ``net.core.rmem_max`` granted: 4 MiB here,
+about 10,000 datagrams) only has to bridge one pass of the loop, and when frames arrive faster than
+the filter takes them the backlog grows in this process's queue and is worked off afterwards.
+(python-can's ``Notifier(loop=...)`` read one frame per pass and only when the queue was empty: the
+kernel buffer then absorbed the whole deficit, and a ``hil demo`` replay at 2,000 frames/s on a
+2-core AMD EPYC host — the service takes about 1,900 there — lost 11 % of its frames once it
+overflowed.  A receive *thread* does not help on such a buffer: each ``recv`` releases the GIL and
+waits up to the 5 ms switch interval to get it back from the busy filter thread, so it read 256
+frames in 0.4–3.3 s.)  ``virtual`` has no descriptor, so it is read by one daemon thread
+(``recv`` timeout :data:`NOTIFIER_TIMEOUT_S`, which bounds :meth:`CanSource.close`) that hands its
+frames over with ``call_soon_threadsafe``.  Only :data:`RX_BACKLOG_MAX` queued frames make the
+queue drop new ones, counted in :attr:`CanSource.n_dropped`.
 
 Every frame is yielded, error frames and remote frames included, flagged (``is_error_frame``,
 ``is_remote_frame``), so the pipeline can count them (``SampleAssembler.push_message`` turns them
@@ -45,7 +57,9 @@ import argparse
 import asyncio
 import configparser
 import json
+import threading
 import time
+import weakref
 from collections.abc import AsyncIterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -58,8 +72,15 @@ from hil.errors import ConfigError, TransportError
 __all__ = ["RxFrame", "CanBusConfig", "CanSource", "can_bus_config", "default_channel", "parse_can_filters",
            "add_can_arguments", "bus_config_from_args"]
 
-#: Reader-thread poll period for buses without a file descriptor (virtual) [s]; bounds close().
+#: Receive-thread poll period (buses without a file descriptor) [s]: bounds how long ``close()`` waits.
 NOTIFIER_TIMEOUT_S = 0.1
+#: Frames the receive queue holds at most before new ones are dropped (and counted) [frames]; about
+#: 0.5 KB each, so ≤ 250 MB — 3.5 recordings of 48 h at 12 s, i.e. a replay far beyond any backlog.
+RX_BACKLOG_MAX = 500_000
+#: Frames read from the bus in one go (one loop callback, or one batch of the receive thread).
+_RX_BATCH = 256
+#: The consumer yields to the event loop once every this many frames (see :meth:`CanSource.recv`).
+_YIELD_EVERY = 16
 _MAX_ID = 0x1FFFFFFF
 _KEY = "can_filters"
 
@@ -76,7 +97,7 @@ class RxFrame(NamedTuple):
     is_extended_id: bool = False
     is_fd: bool = False
     channel: str | None = None
-    t_mono_ns: int = 0     #: ``time.perf_counter_ns()`` when the frame reached the event loop
+    t_mono_ns: int = 0     #: ``time.perf_counter_ns()`` when the consumer took it from the queue
     message: can.Message | None = None  #: the python-can message itself
 
     @classmethod
@@ -319,19 +340,86 @@ class _END:
     """Sentinel queued by :meth:`CanSource.close` after the last frame."""
 
 
-class _Reader(can.AsyncBufferedReader):
-    """AsyncBufferedReader that stamps each message with ``perf_counter_ns`` on arrival and also
-    queues bus errors (raised from the iterator) and an end marker."""
+#: the buses a started, unclosed CanSource reads (one reader per bus, as python-can's Notifier)
+_ACTIVE: weakref.WeakSet[can.BusABC] = weakref.WeakSet()
+_ACTIVE_LOCK = threading.Lock()
 
-    def on_message_received(self, msg: can.Message) -> None:
-        if not self._is_stopped:
-            self.buffer.put_nowait((time.perf_counter_ns(), msg))  # type: ignore[arg-type]
+
+class _Reader:
+    """The receive queue, filled on the event loop (by :func:`_drain` or :class:`_RxThread`'s batches):
+    each item is ``(perf_counter_ns at arrival, can.Message)``, a bus error (raised from the iterator) or
+    the end marker.  Frames beyond :data:`RX_BACKLOG_MAX` queued are dropped and counted."""
+
+    def __init__(self) -> None:
+        self.buffer: asyncio.Queue[Any] = asyncio.Queue()
+        self.n_dropped = 0
+
+    def put_batch(self, items: list[tuple[int, can.Message]]) -> None:
+        room = RX_BACKLOG_MAX - self.buffer.qsize()
+        for item in items[:max(room, 0)]:
+            self.buffer.put_nowait(item)
+        self.n_dropped += max(len(items) - max(room, 0), 0)
 
     def on_error(self, exc: Exception) -> None:
-        self.buffer.put_nowait(exc)  # type: ignore[arg-type]
+        self.buffer.put_nowait(exc)
 
     def end(self) -> None:
-        self.buffer.put_nowait(_END)  # type: ignore[arg-type]
+        self.buffer.put_nowait(_END)
+
+
+def _drain(bus: can.BusABC, reader: _Reader) -> None:
+    """``loop.add_reader`` callback: move up to :data:`_RX_BATCH` waiting frames into the queue (the
+    descriptor is level-triggered, so more waiting means another call on the next pass)."""
+    clock = time.perf_counter_ns
+    batch: list[tuple[int, can.Message]] = []
+    try:
+        while len(batch) < _RX_BATCH and (msg := bus.recv(0.0)) is not None:
+            batch.append((clock(), msg))
+    except Exception as exc:  # noqa: BLE001 - any bus failure goes to the consumer
+        reader.put_batch(batch)
+        reader.on_error(exc)
+        raise _BusFailed from exc
+    reader.put_batch(batch)
+
+
+class _BusFailed(Exception):
+    """Raised by :func:`_drain` after it queued a bus error (the source then stops reading)."""
+
+
+class _RxThread(threading.Thread):
+    """Reads ``bus`` until stopped and hands the frames to ``reader`` on ``loop`` (module docstring).
+
+    Each frame is stamped with ``perf_counter_ns`` as it leaves ``bus.recv``; what is already waiting
+    is read without blocking (up to :data:`_RX_BATCH`) and handed over as one batch, so a burst costs
+    one ``call_soon_threadsafe``.  A bus error is handed over and ends the thread.
+    """
+
+    def __init__(self, bus: can.BusABC, loop: asyncio.AbstractEventLoop, reader: _Reader) -> None:
+        super().__init__(name=f"CanSource rx {getattr(bus, 'channel_info', '?')}", daemon=True)
+        self.bus, self.loop, self.reader = bus, loop, reader
+        self.stopping = threading.Event()
+
+    def run(self) -> None:
+        bus, clock = self.bus, time.perf_counter_ns
+        while not self.stopping.is_set():
+            try:
+                msg = bus.recv(NOTIFIER_TIMEOUT_S)
+                if msg is None:
+                    continue
+                batch = [(clock(), msg)]
+                while len(batch) < _RX_BATCH and (msg := bus.recv(0.0)) is not None:
+                    batch.append((clock(), msg))
+            except Exception as exc:  # noqa: BLE001 - any bus failure goes to the consumer
+                if not self.stopping.is_set():
+                    self._hand(self.reader.on_error, exc)
+                return
+            self._hand(self.reader.put_batch, batch)
+
+    def _hand(self, fn: Any, arg: Any) -> None:
+        try:
+            self.loop.call_soon_threadsafe(fn, arg)
+        except RuntimeError:  # the loop is closed: nobody is listening any more
+            self.stopping.set()
 
 
 class CanSource:
@@ -350,9 +438,12 @@ class CanSource:
                 pipeline.on_frame(f.t_rx, f.arbitration_id, f.data)
 
     :meth:`recv` with a timeout lets the caller run housekeeping (``SampleAssembler.poll``) when
-    the bus is quiet.  :meth:`close` stops the Notifier, delivers what is already queued, then ends
-    the iteration (``StopAsyncIteration``) and shuts the bus down.  Counters: :attr:`n_frames`,
-    :attr:`n_error_frames`, :attr:`n_remote_frames`, :attr:`backlog_max` (largest queue length seen).
+    the bus is quiet.  :meth:`close` stops reading, delivers what is already queued, then
+    ends the iteration (``StopAsyncIteration``) and shuts the bus down.  Counters: :attr:`n_frames`,
+    :attr:`n_error_frames`, :attr:`n_remote_frames`, :attr:`backlog_max` (largest queue length seen),
+    :attr:`n_dropped` (frames the full queue dropped), :attr:`wait_max_s` (longest a frame waited in the
+    queue, from leaving ``bus.recv`` to the consumer; the ``t_mono_ns`` of each :class:`RxFrame` is the
+    moment the consumer took it, so the pipeline's latency is its own work, as with a loop-driven read).
     """
 
     def __init__(self, bus: can.BusABC | CanBusConfig, *, own_bus: bool | None = None) -> None:
@@ -365,30 +456,68 @@ class CanSource:
             self.bus = bus
             self._own_bus = bool(own_bus)
         self._reader: _Reader | None = None
-        self._notifier: can.Notifier | None = None
+        self._thread: _RxThread | None = None
+        self._fd: int | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
         self._closed = False
         self._ended = False
         self.n_frames = 0
         self.n_error_frames = 0
         self.n_remote_frames = 0
         self.backlog_max = 0
+        self.wait_max_s = 0.0
 
     @property
     def channel_info(self) -> str:
         return str(getattr(self.bus, "channel_info", "?"))
 
     def start(self) -> None:
-        """Attach the Notifier to the running loop (done on first use; call early to not miss frames)."""
-        if self._notifier is not None:
+        """Start reading for the running loop (done on first use; call early to not miss frames).  A
+        bus that another :class:`CanSource` already reads is a TransportError."""
+        if self._loop is not None:
             return
         if self._closed:
             raise TransportError("CanSource is closed")
-        loop = asyncio.get_running_loop()
+        with _ACTIVE_LOCK:
+            if self.bus in _ACTIVE:
+                raise TransportError(f"cannot read bus {self.channel_info}: another CanSource reads it")
+            _ACTIVE.add(self.bus)
+        self._loop = asyncio.get_running_loop()
         self._reader = _Reader()
+        fd = -1
         try:
-            self._notifier = can.Notifier(self.bus, [self._reader], timeout=NOTIFIER_TIMEOUT_S, loop=loop)
-        except ValueError as exc:  # the bus already has an active Notifier
-            raise TransportError(f"cannot read bus {self.channel_info}: {exc}") from exc
+            fd = int(self.bus.fileno())
+        except (NotImplementedError, OSError, ValueError):
+            pass
+        if fd >= 0:
+            self._fd = fd
+            self._loop.add_reader(fd, self._on_readable)
+        else:
+            self._thread = _RxThread(self.bus, self._loop, self._reader)
+            self._thread.start()
+
+    def _on_readable(self) -> None:
+        assert self._reader is not None and self._loop is not None
+        try:
+            _drain(self.bus, self._reader)
+        except _BusFailed:
+            self._stop_reading()
+
+    def _stop_reading(self) -> None:
+        if self._fd is not None and self._loop is not None:
+            try:
+                self._loop.remove_reader(self._fd)
+            except (RuntimeError, ValueError, OSError):  # loop closed
+                pass
+            self._fd = None
+        if self._thread is not None:
+            self._thread.stopping.set()
+            self._thread.join(timeout=max(1.0, 5 * NOTIFIER_TIMEOUT_S))
+
+    @property
+    def n_dropped(self) -> int:
+        """Frames dropped because the receive queue held :data:`RX_BACKLOG_MAX` already."""
+        return 0 if self._reader is None else self._reader.n_dropped
 
     async def recv(self, timeout_s: float | None = None) -> RxFrame | None:
         """The next frame, or None after ``timeout_s`` without one; raises StopAsyncIteration once closed."""
@@ -407,9 +536,15 @@ class CanSource:
             raise StopAsyncIteration
         if isinstance(item, Exception):
             raise TransportError(f"CAN bus {self.channel_info} failed: {item}") from item
-        t_mono_ns, msg = item
+        t_arrival_ns, msg = item
+        t_mono_ns = time.perf_counter_ns()  # taken up now: the pipeline's latency is its own work
+        self.wait_max_s = max(self.wait_max_s, (t_mono_ns - t_arrival_ns) * 1e-9)
         frame = RxFrame.from_message(msg, t_mono_ns)
         self.n_frames += 1
+        if self.n_frames % _YIELD_EVERY == 0:
+            # get() on a non-empty queue never suspends: while a backlog is worked off, let the loop run
+            # its other tasks (housekeeping, the thread's batches) now and then
+            await asyncio.sleep(0)
         if frame.is_error_frame:
             self.n_error_frames += 1
         elif frame.is_remote_frame:
@@ -427,17 +562,27 @@ class CanSource:
     def stats(self) -> dict[str, Any]:
         return {"n_frames": self.n_frames, "n_error_frames": self.n_error_frames,
                 "n_remote_frames": self.n_remote_frames, "backlog_max": self.backlog_max,
-                "channel": self.channel_info}
+                "n_dropped": self.n_dropped, "wait_max_s": self.wait_max_s, "channel": self.channel_info}
 
     def close(self) -> None:
-        """Stop the Notifier, end the iteration after the queued frames, shut the bus down (idempotent)."""
+        """Stop reading, end the iteration after the frames already queued, shut the bus down
+        (idempotent)."""
         if self._closed:
             return
         self._closed = True
-        if self._notifier is not None:
-            self._notifier.stop(timeout=max(1.0, 5 * NOTIFIER_TIMEOUT_S))
+        if self._loop is not None:
+            self._stop_reading()
+            with _ACTIVE_LOCK:
+                _ACTIVE.discard(self.bus)
         if self._reader is not None:
-            self._reader.end()
+            assert self._loop is not None
+            if self._thread is None:  # the loop's reader: everything read is queued already
+                self._reader.end()
+            else:
+                try:  # after the batches the thread has handed over (the loop runs callbacks in order)
+                    self._loop.call_soon_threadsafe(self._reader.end)
+                except RuntimeError:  # loop closed
+                    self._reader.end()
         else:
             self._ended = True
         if self._own_bus:
