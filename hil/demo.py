@@ -495,6 +495,9 @@ def summary_lines(r: DemoResult) -> list[str]:
                           + (f" ({', '.join(f'{k} {v}' for k, v in sorted(gate.items()))})" if gate else "")),
            row("input rejects", ", ".join(f"{k} {v}" for k, v in sorted(rej.items())) if rej else "none"),
            row("states over zenoh", f"{r.states_over_zenoh} (sequence gaps {r.zenoh_seq_gaps})")]
+    if "rx_backlog_max" in c:
+        out.append(row("service receive queue", f"backlog max {c['rx_backlog_max']} frames, dropped "
+                                                f"{c.get('rx_dropped', 0)} (frames waiting for the filter)"))
     if rv:
         out += [row(f"RSS error {w[0]:g}-{w[1]:g} h", f"mean {_fmt(rv.get('rss_mean_km'))} km, "
                     f"max {_fmt(rv.get('rss_max_km'))} km" + (f"  ({rv['window_note']})"

@@ -41,7 +41,10 @@ Defaults (decided here, documented in the README):
 
 Health: the pipeline's ``/health`` record every 500 samples, plus one (event ``interval``) every
 :data:`HEALTH_INTERVAL_S` of wall time while frames arrive, so a zenoh watcher sees fresh counters at
-any cadence.
+any cadence.  Its counters include the receive queue (:class:`~hil.io.can_source.CanSource`):
+``rx_backlog`` (frames waiting for the filter when the last frame was taken), ``rx_backlog_max`` and
+``rx_dropped`` (frames the full queue dropped) — a replay that outruns the filter shows up there
+first.
 
 Stopping: SIGINT or SIGTERM (asyncio signal handlers) → the frames already queued are processed →
 a last snapshot → :meth:`Pipeline.close` (an open sample becomes ``incomplete_sample``, a final
@@ -596,15 +599,19 @@ class Service:
     async def _receive(self) -> None:
         assert self.source is not None
         gate = self.gate
-        async for fr in self.source:
+        src, c = self.source, self.pipe.counters
+        async for fr in src:
             self.n_rx += 1
             self._t_last_frame = time.monotonic()
+            # the receive queue in /health (and so over zenoh): what waits for the filter right now
+            c["rx_backlog"] = src.backlog
+            c["rx_backlog_max"] = src.backlog_max
+            c["rx_dropped"] = src.n_dropped
             if gate is None:
                 self._feed(fr)
                 continue
             for f in gate.push(fr):
                 self._feed(f)
-            c = self.pipe.counters
             c["resumed_skip"] = self._skip_base[0] + gate.n_skipped_samples
             c["resumed_skip_frames"] = self._skip_base[1] + gate.n_skipped_frames
             if gate.open:

@@ -258,6 +258,8 @@ def test_every_sample_processed_and_every_state_reaches_the_subscriber(e2e: dict
     c = health["counters"]
     assert c["frames"] == N_FRAMES and c["samples_processed"] == N_SAMPLES
     assert health["rejects"] == {} and c["rejects_total"] == 0
+    # the receive queue's counters: nothing dropped; the last frame found the queue empty behind it
+    assert c["rx_dropped"] == 0 and c["rx_backlog"] == 0 and c["rx_backlog_max"] >= 0
     sub = e2e["sub"]
     assert [s["seq"] for s in sub["states"]] == list(range(N_SAMPLES))  # every state, in order, once
     assert sub["latest_seq"] == N_SAMPLES - 1  # the queryable answered with the latest state

@@ -515,6 +515,11 @@ class CanSource:
             self._thread.join(timeout=max(1.0, 5 * NOTIFIER_TIMEOUT_S))
 
     @property
+    def backlog(self) -> int:
+        """Frames waiting in the receive queue now."""
+        return 0 if self._reader is None else self._reader.buffer.qsize()
+
+    @property
     def n_dropped(self) -> int:
         """Frames dropped because the receive queue held :data:`RX_BACKLOG_MAX` already."""
         return 0 if self._reader is None else self._reader.n_dropped
