@@ -5,9 +5,9 @@
               [--zenoh-listen E] [--zenoh-connect E] [--zenoh-config F] [--no-zenoh]
               [--resume RUN.mcap] [--snapshot-every N] [--idle-exit S] [--quiet]
 
-Data flow (one process: one asyncio event loop, plus the thread that drains the bus)::
+Data flow (one process, one asyncio event loop; a thread only for a bus without a descriptor)::
 
-    can.Bus ─ receive thread ─▶ CanSource (hil.io.can_source) ─▶ [ResumeGate] ─▶ Pipeline.on_frame
+    can.Bus ─ drained per loop pass ─▶ CanSource (hil.io.can_source) ─▶ [ResumeGate] ─▶ Pipeline.on_frame
         │                                                                       (the codec validates
         │                                                                        and assembles samples)
         ▼
@@ -23,7 +23,7 @@ Start-up order, so that "ready" means ready: scenario → filter → **warm-up**
 the same scenario takes two steps, so numba's kernels are compiled or loaded from cache *before*
 any frame can arrive: a compile while frames arrive would hold the first samples back by up to a
 minute, and pile up a backlog of that length) →
-MCAP / Rerun files → CAN bus and its receive thread → zenoh session, publishers, queryable and the
+MCAP / Rerun files → CAN bus and its reader on the loop → zenoh session, publishers, queryable and the
 liveliness token ``hil/<spacecraft>/alive`` → the line ``hil serve: ready ...`` on stderr.
 
 Defaults (decided here, documented in the README):
@@ -248,9 +248,10 @@ def enlarge_rx_buffer(bus: Any, n_bytes: int = RX_BUFFER_BYTES) -> int | None:
     [bytes] (``getsockopt``), or None when the bus has no socket we know (e.g. ``virtual``).
 
     Socketcan buses expose ``bus.socket``; udp_multicast keeps its socket at ``bus._multicast._socket``
-    (python-can 4.x).  Frames wait there only until the receive thread of
-    :class:`~hil.io.can_source.CanSource` takes them (it drains the socket while the filter runs), so the
-    buffer bounds a stall of that thread, e.g. a long GIL-holding call, not of the filter.
+    (python-can 4.x).  Frames wait there only until the loop next comes round:
+    :class:`~hil.io.can_source.CanSource` then drains the socket into its own queue, and its consumer
+    yields every 16 frames, so the buffer bounds one pass of the loop (a filter step, a checkpoint),
+    not a backlog.
     """
     import socket as _socket
 

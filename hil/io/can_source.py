@@ -367,23 +367,27 @@ class _Reader:
         self.buffer.put_nowait(_END)
 
 
-def _drain(bus: can.BusABC, reader: _Reader) -> None:
-    """``loop.add_reader`` callback: move up to :data:`_RX_BATCH` waiting frames into the queue (the
-    descriptor is level-triggered, so more waiting means another call on the next pass)."""
+def _read_waiting(bus: can.BusABC, batch: list[tuple[int, can.Message]]) -> None:
+    """Append what is already waiting on ``bus`` (``recv(0)``, stamped on arrival) until it is empty
+    or ``batch`` holds :data:`_RX_BATCH`; a bus error propagates, ``batch`` keeps what came before."""
     clock = time.perf_counter_ns
+    while len(batch) < _RX_BATCH and (msg := bus.recv(0.0)) is not None:
+        batch.append((clock(), msg))
+
+
+def _drain(bus: can.BusABC, reader: _Reader) -> bool:
+    """``loop.add_reader`` callback: move up to :data:`_RX_BATCH` waiting frames into the queue (the
+    descriptor is level-triggered, so more waiting means another call on the next pass).  False after
+    a bus error, which is queued behind the frames read before it."""
     batch: list[tuple[int, can.Message]] = []
     try:
-        while len(batch) < _RX_BATCH and (msg := bus.recv(0.0)) is not None:
-            batch.append((clock(), msg))
+        _read_waiting(bus, batch)
     except Exception as exc:  # noqa: BLE001 - any bus failure goes to the consumer
         reader.put_batch(batch)
         reader.on_error(exc)
-        raise _BusFailed from exc
+        return False
     reader.put_batch(batch)
-
-
-class _BusFailed(Exception):
-    """Raised by :func:`_drain` after it queued a bus error (the source then stops reading)."""
+    return True
 
 
 class _RxThread(threading.Thread):
@@ -407,8 +411,7 @@ class _RxThread(threading.Thread):
                 if msg is None:
                     continue
                 batch = [(clock(), msg)]
-                while len(batch) < _RX_BATCH and (msg := bus.recv(0.0)) is not None:
-                    batch.append((clock(), msg))
+                _read_waiting(bus, batch)
             except Exception as exc:  # noqa: BLE001 - any bus failure goes to the consumer
                 if not self.stopping.is_set():
                     self._hand(self.reader.on_error, exc)
@@ -498,9 +501,7 @@ class CanSource:
 
     def _on_readable(self) -> None:
         assert self._reader is not None and self._loop is not None
-        try:
-            _drain(self.bus, self._reader)
-        except _BusFailed:
+        if not _drain(self.bus, self._reader):
             self._stop_reading()
 
     def _stop_reading(self) -> None:
