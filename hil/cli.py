@@ -1,4 +1,4 @@
-"""The ``hil`` command line: estimate, review, paper, serve, watch, demo, bench, vcan.
+"""The ``hil`` command line: estimate, review, paper, sweep, serve, watch, demo, bench, vcan.
 
 Each subcommand lives in its own module exposing ``register(subparsers)``, which adds its parser and
 sets ``func`` to a ``run(args) -> int``.  Command modules keep heavy imports (numba kernels, zenoh,
@@ -23,6 +23,7 @@ COMMAND_MODULES = (
     "hil.estimate",
     "hil.review",
     "hil.paper",
+    "hil.sweep",
     "hil.serve",
     "hil.watch",
     "hil.demo",

@@ -203,17 +203,20 @@ class PaperRow:
 #: files use P0 = 100 km / 100 m/s, σ_w per RSW axis from the unmodelled gravity and κ = 0, and Table 3 an
 #: acquisition mode with underweighting (see their headers).  ``None`` unsets a key (isotropic σ_w).
 _ISOTROPIC: tuple[tuple[str, Any], ...] = (("process_noise_acc_rsw_m_s2", None),)
-LITERAL_T2_T4: tuple[tuple[str, Any], ...] = (("sigma_position_km", 30.0), ("sigma_velocity_m_s", 30.0),
-                                              ("process_noise_acc_m_s2", 1e-5), *_ISOTROPIC, ("kappa", "3-L"))
-LITERAL_T3: tuple[tuple[str, Any], ...] = (("process_noise_acc_m_s2", 1e-5), *_ISOTROPIC, ("kappa", "3-L"),
-                                           ("acquisition", False))
+LITERAL_T2_T4: tuple[tuple[str, Any], ...] = (("tuning", "paper"), ("sigma_position_km", 30.0),
+                                              ("sigma_velocity_m_s", 30.0), ("process_noise_acc_m_s2", 1e-5),
+                                              *_ISOTROPIC, ("kappa", "3-L"))
+LITERAL_T3: tuple[tuple[str, Any], ...] = (("tuning", "paper"), ("sigma_position_km", 100.0),
+                                           ("sigma_velocity_m_s", 100.0), ("process_noise_acc_m_s2", 1e-5),
+                                           *_ISOTROPIC, ("kappa", "3-L"), ("acquisition", False))
 
 #: The information bound of a row: the same filter, recording and P0 with *no* process noise.  Its
 #: covariance is then the prior plus the Fisher information of every |B| sample so far, linearised along
 #: the estimate (the Bayesian Cramér–Rao bound of the row, were the dynamics exactly the filter's
 #: deterministic model): no estimator that uses only these samples beats it on average.
 BOUND_OVERRIDES: tuple[tuple[str, Any], ...] = (("process_noise_acc_m_s2", 0.0), *_ISOTROPIC,
-                                                ("process_noise_bstar", 0.0), ("process_noise_bias_nT", 0.0))
+                                                ("process_noise_bstar", 0.0), ("process_noise_bias_nT", 0.0),
+                                                ("gate_nis", math.inf), ("lock_monitor", False))
 
 
 def has_bound(row: PaperRow) -> bool:
@@ -985,14 +988,15 @@ def build_results(rows: Sequence[PaperRow], job_results: Sequence[dict[str, Any]
                       "sigma_pos_km": s.get("sigma_pos_mean_km"), "error": r.get("error"),
                       "track_file": r.get("track_file")})
     cases.sort(key=lambda c: c["case"])
-    timing = {"wall_s": wall_s, "jobs": jobs, "n_runs": len(runs),
-              "generate_s_total": sum(j.get("generate_wall_s", 0.0) for j in job_results),
-              "run_s_total": sum(r.get("wall_s", 0.0) for r in runs),
-              "per_row_mean_run_s": {}}
+    per_row: dict[str, float] = {}
     for row in rows:
         w = [r["wall_s"] for r in runs if r["row_id"] == row.id and r["kind"] in ("row", "magsat")]
         if w:
-            timing["per_row_mean_run_s"][row.id] = sum(w) / len(w)
+            per_row[row.id] = sum(w) / len(w)
+    timing: dict[str, Any] = {"wall_s": wall_s, "jobs": jobs, "n_runs": len(runs),
+                              "generate_s_total": sum(j.get("generate_wall_s", 0.0) for j in job_results),
+                              "run_s_total": sum(r.get("wall_s", 0.0) for r in runs),
+                              "per_row_mean_run_s": per_row}
     counts: dict[str, int] = {}
     for e in out_rows:
         counts[e["verdict"]["status"]] = counts.get(e["verdict"]["status"], 0) + 1
@@ -1393,7 +1397,11 @@ def register(subparsers: Any) -> None:
     p.add_argument("--regime", choices=("paper", "realistic", "consider", "both", "all"), default="all",
                    help="paper = filter IGRF9, realistic = IGRF8, consider = IGRF8 with consider "
                         "parameters; both = paper + realistic; all = the three (default all)")
-    p.add_argument("--jobs", type=int, default=2, help="parallel worker processes (default 2)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--jobs", type=int, default=None,
+                   help="workers of the local dask cluster (default: the cores; 1 = in this process)")
+    g.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run the jobs on a running dask scheduler, e.g. tcp://host:8786 (hil.campaign)")
     p.add_argument("--out", type=Path, default=Path("docs/paper"),
                    help="output directory (default docs/paper)")
     p.add_argument("--work", type=Path, default=None,
@@ -1439,7 +1447,7 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError(f"--figures-only: neither {raw_file} nor {f} found (run `hil paper` first)")
         print(_write(res, out, figures=not args.no_figures))
         return 0
-    if args.jobs < 1:
+    if args.jobs is not None and args.jobs < 1:
         raise ConfigError(f"--jobs {args.jobs}: need ≥ 1", key="jobs")
     if not args.seeds:
         raise ConfigError("--seeds: give at least one seed", key="seeds")
@@ -1455,25 +1463,18 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     commit = _git_commit()
     results: list[dict[str, Any]] = []
-    # one BLAS thread per worker: the pool is the parallelism
-    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
-        os.environ.setdefault(var, "1")
-    if args.jobs == 1:
-        for k, job in enumerate(jobs, 1):
-            results.append(run_job(job))
-            _progress(k, len(jobs), t0)
-    else:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor, as_completed
+    from hil.campaign import run_campaign
 
-        with ProcessPoolExecutor(max_workers=args.jobs, mp_context=mp.get_context("spawn")) as pool:
-            futs = [pool.submit(run_job, j) for j in jobs]
-            for k, fut in enumerate(as_completed(futs), 1):
-                results.append(fut.result())
-                _progress(k, len(jobs), t0)
+    def describe(i: int, r: dict[str, Any]) -> str:
+        failed = f" FAILED {r['error']}" if r.get("error") else ""
+        return f"recording {r.get('key')} seed {r.get('seed')}{failed}"
+
+    results = run_campaign(run_job, jobs, jobs=args.jobs, scheduler=args.scheduler, label="hil paper",
+                           describe=describe)
     wall = time.perf_counter() - t0
     raw = {"tables": list(args.tables), "rows": args.rows, "seeds": list(args.seeds),
-           "regimes": list(regimes), "quick": bool(args.quick), "wall_s": wall, "jobs": args.jobs,
+           "regimes": list(regimes), "quick": bool(args.quick), "wall_s": wall,
+           "jobs": args.jobs or os.cpu_count() or 1, "scheduler": args.scheduler,
            "git_commit": commit, "job_results": results}
     (work / RAW_RESULTS).write_text(json.dumps(raw, default=str) + "\n", encoding="utf-8")
     res = _results_from_raw(raw)
@@ -1489,9 +1490,3 @@ def _results_from_raw(raw: dict[str, Any]) -> dict[str, Any]:
     return build_results(rows, raw["job_results"], seeds=raw["seeds"], regimes=raw["regimes"],
                          quick=raw["quick"], wall_s=raw["wall_s"], jobs=raw["jobs"],
                          git_commit=raw.get("git_commit"))
-
-
-def _progress(k: int, n: int, t0: float) -> None:
-    el = time.perf_counter() - t0
-    eta = el / k * (n - k)
-    _note(f"hil paper: recording {k}/{n} done, {el / 60.0:.1f} min elapsed, ETA {eta / 60.0:.1f} min")

@@ -86,7 +86,7 @@ import os
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -95,6 +95,8 @@ from numpy.typing import NDArray
 
 from firmware_sim.codec import MagSample, Reject, SampleAssembler, Status
 from hil.errors import DataError, EstimationError, TransportError
+from hil.estimation.acquisition import ModeController
+from hil.estimation.tuning import orbit_period_s, resolve_filter_spec
 from hil.scenario import Scenario
 
 FloatArray = NDArray[np.float64]
@@ -120,7 +122,7 @@ __all__ = [
 ]
 
 #: ``format`` of :meth:`Pipeline.snapshot` dicts.
-SNAPSHOT_FORMAT = "magnav-hil-pipeline-snapshot/1"
+SNAPSHOT_FORMAT = "magnav-hil-pipeline-snapshot/2"
 #: STATUS bits that make a sample unusable (pipeline reject with this reason).
 STATUS_REJECTS: tuple[tuple[Status, str], ...] = (
     (Status.SENSOR_FAULT, "sensor_fault"),
@@ -148,6 +150,10 @@ _FILTER_TIME_AHEAD = 100
 # --------------------------------------------------------------------------------------------
 # records (what sinks receive)
 # --------------------------------------------------------------------------------------------
+
+
+#: Mode events carried by each health record (the latest ones).
+_MODE_EVENTS_KEEP = 8
 
 
 @dataclass(frozen=True, slots=True)
@@ -208,6 +214,7 @@ class ResidualRecord:
     acquisition: bool
     underweight_p: float
     innovation_scale: float
+    mode: str = "tracking"
 
 
 @dataclass(frozen=True, slots=True)
@@ -233,6 +240,7 @@ class StateRecord:
     acquisition: bool
     n_updates: int
     n_rejected: int
+    mode: str = "tracking"
 
 
 @dataclass(frozen=True, slots=True)
@@ -265,6 +273,7 @@ class ErrorRecord:
     nees: float
     vel_rss_m_s: float
     acquisition: bool
+    mode: str = "tracking"
 
 
 @dataclass(frozen=True, slots=True)
@@ -303,6 +312,9 @@ class HealthRecord:
     latency_total_ms: dict[str, float]
     sink_errors: int
     wall_elapsed_s: float
+    mode: str = "tracking"
+    mode_counts: dict[str, int] = field(default_factory=dict)
+    mode_events: tuple[dict[str, Any], ...] = ()
 
 
 class Sink:
@@ -432,6 +444,11 @@ class Pipeline:
         if health_every < 1:
             raise ValueError(f"health_every must be ≥ 1, got {health_every}")
         self.bundle = bundle
+        # the bundle's scenario carries the resolved tuning (hil.estimation.tuning); same file otherwise
+        if getattr(bundle, "scenario", None) is not None:
+            scenario = bundle.scenario
+        elif scenario.filter.kappa is None or scenario.filter.gate_nis is None:
+            scenario = replace(scenario, filter=resolve_filter_spec(scenario))
         self.scenario = scenario
         self.filter = bundle.filter
         self.layout = bundle.layout
@@ -461,9 +478,10 @@ class Pipeline:
         self.repairs: Counter[str] = Counter()
         self.flagged: Counter[str] = Counter()
         self.sink_errors = 0
-        # acquisition
-        self.acquiring = bool(fs.acquisition)
-        self._n_below = 0
+        # modes: acquisition, tracking, loss, re-acquisition (hil.estimation.acquisition)
+        self.modes = ModeController(bundle, fs, orbit_period_s(scenario.orbit.semi_major_axis_m),
+                                    scenario.sample_interval_s)
+        self.mode_counts: Counter[str] = Counter()
         self._t_start_s = float(self.filter.t_s)
         self.transitions: list[AcquisitionTransition] = []
         # consider parameters (filter.consider_field_*): on from the start, or switched on later
@@ -488,20 +506,19 @@ class Pipeline:
         self._apply_mode()
 
     # ------------------------------------------------------------------ mode
+    @property
+    def acquiring(self) -> bool:
+        """True while the filter acquires or re-acquires (:mod:`hil.estimation.lock`)."""
+        return self.modes.acquiring
+
+    @property
+    def mode(self) -> str:
+        """The filter's mode: acquiring, tracking, lost or reacquiring."""
+        return self.modes.mode
+
     def _apply_mode(self) -> None:
-        """Set κ and underweighting for the current mode on the filter."""
-        fs = self.scenario.filter
-        f = self.filter
-        if f.step_detector is not None:  # the step detector watches converged innovations only
-            f.step_detector.armed = not self.acquiring
-        if self.acquiring:
-            if hasattr(f, "set_scaling"):
-                f.set_scaling(kappa=fs.acquisition_kappa)
-            f.underweight_p = fs.acquisition_underweight - 1.0
-        else:
-            if hasattr(f, "set_scaling"):
-                f.set_scaling(kappa=fs.kappa)
-            f.underweight_p = 0.0
+        """Set κ, underweighting, the gate and the step detector for the current mode on the filter."""
+        self.modes.apply()
 
     # --------------------------------------------------------------- dispatch
     def _emit(self, hook: str, rec: Any) -> None:
@@ -683,11 +700,22 @@ class Pipeline:
             self.repairs[f"{rp.stage}:{rp.kind}"] += 1
         if res.constrained:
             self.counters["state_constrained"] += 1
-        was_acq = self.acquiring
+        was_acq, mode_before = self.acquiring, self.mode
         self._emit("on_residual", ResidualRecord(sample.t_unix_utc_s, t_s, sample.counter, y, res, p_repairs,
-                                                 was_acq, f.underweight_p, f.innovation_scale))
-        state = self._state_record(sample, t_s, was_acq)
-        transition = self._acquisition_check(state)
+                                                 was_acq, f.underweight_p, f.innovation_scale, mode_before))
+        P_rr = f.P[self._r, self._r]
+        sigma = math.sqrt(max(float(P_rr[0, 0] + P_rr[1, 1] + P_rr[2, 2]), 0.0))
+        mode, event = self.modes.after_update(t_s, y, None if att_invalid else q, res, sigma)
+        self.mode_counts[mode] += 1
+        state = self._state_record(sample, t_s, mode != "tracking", mode)
+        transition = None
+        if event is not None:
+            self.counters[f"mode_{event.kind}"] += 1
+            if event.kind == "acquisition_exit":
+                transition = AcquisitionTransition(state.t_unix_utc_s, state.t_s, state.n_updates,
+                                                   state.sigma_pos_m / 1000.0,
+                                                   self.scenario.filter.resolved_kappa)
+                self.transitions.append(transition)
         lat = self._clock() - t0
         self._lat_window.append(lat)
         self._lat_all.add(lat)
@@ -696,11 +724,13 @@ class Pipeline:
         self._since_health += 1
         if transition is not None:
             self._emit_health("acquisition_exit")
+        elif event is not None and event.kind in ("lost", "impossible_state", "handover"):
+            self._emit_health(event.kind)
         elif self._since_health >= self.health_every:
             self._emit_health("periodic")
         return state
 
-    def _state_record(self, sample: MagSample, t_s: float, acq: bool) -> StateRecord:
+    def _state_record(self, sample: MagSample, t_s: float, acq: bool, mode: str) -> StateRecord:
         f = self.filter
         # The filters' x and P are read-only and never modified in place (hil.estimation.ukf), so the
         # record can hold them (and views of them) without copying; anything writable is copied.
@@ -714,7 +744,7 @@ class Pipeline:
         sig = math.sqrt(max(float(P_rr[0, 0] + P_rr[1, 1] + P_rr[2, 2]), 0.0))
         return StateRecord(sample.t_unix_utc_s, t_s, self._epoch_utc, sample.counter, x, P, self._labels,
                            x[r], x[v], None if self._bstar is None else float(x[self._bstar]), x[self._bias],
-                           P_rr, P[v, v], sig, acq, int(f.n_updates), int(f.n_rejected))
+                           P_rr, P[v, v], sig, acq, int(f.n_updates), int(f.n_rejected), mode)
 
     def _maybe_switch_consider_on(self, t_s: float) -> None:
         """Give the consider parameters their a-priori covariance (σ_c² I, uncorrelated with the rest) once
@@ -737,24 +767,6 @@ class Pipeline:
         self._consider_pending = False
         self.counters["consider_switched_on"] += 1
 
-    def _acquisition_check(self, state: StateRecord) -> AcquisitionTransition | None:
-        if not self.acquiring:
-            return None
-        fs = self.scenario.filter
-        if state.sigma_pos_m < fs.acquisition_exit_sigma_km * 1000.0:
-            self._n_below += 1
-        else:
-            self._n_below = 0
-        elapsed_h = (state.t_s - self._t_start_s) / 3600.0
-        if self._n_below >= fs.acquisition_exit_updates and elapsed_h >= fs.acquisition_min_h:
-            self.acquiring = False
-            self._apply_mode()
-            tr = AcquisitionTransition(state.t_unix_utc_s, state.t_s, state.n_updates,
-                                       state.sigma_pos_m / 1000.0, fs.kappa)
-            self.transitions.append(tr)
-            return tr
-        return None
-
     # ----------------------------------------------------------------- health
     def health(self, event: str = "periodic") -> HealthRecord:
         """The current health record (does not emit it)."""
@@ -766,7 +778,9 @@ class Pipeline:
         return HealthRecord(t, event, counters, dict(self.rejects), dict(self.gate_rejects),
                             dict(self.repairs), dict(self.flagged), self.acquiring, tuple(self.transitions),
                             _latency_stats(self._lat_window), self._lat_all.stats(),
-                            self.sink_errors, time.monotonic() - self._wall0)
+                            self.sink_errors, time.monotonic() - self._wall0, self.mode,
+                            dict(self.mode_counts),
+                            tuple(e.to_dict() for e in self.modes.events[-_MODE_EVENTS_KEEP:]))
 
     def _emit_health(self, event: str) -> None:
         rec = self.health(event)
@@ -814,8 +828,10 @@ class Pipeline:
             "scenario": self.scenario.name,
             "filter_type": type(self.filter).__name__,
             "filter": self.filter.state.to_dict(),
-            "acquisition": {"active": self.acquiring, "n_below": self._n_below, "t_start_s": self._t_start_s,
+            "acquisition": {"active": self.acquiring, "t_start_s": self._t_start_s,
                             "transitions": [t.to_dict() for t in self.transitions]},
+            "modes": self.modes.to_dict(),
+            "mode_counts": dict(self.mode_counts),
             "consider_pending": self._consider_pending,
             "counters": dict(self.counters),
             "rejects": dict(self.rejects),
@@ -845,8 +861,8 @@ class Pipeline:
                             f"{type(self.filter).__name__}")
         rep = self.filter.set_state(FilterState.from_dict(snap["filter"]))
         acq = snap["acquisition"]
-        self.acquiring = bool(acq["active"])
-        self._n_below = int(acq["n_below"])
+        self.modes.load(snap["modes"])
+        self.mode_counts = Counter({k: int(v) for k, v in snap.get("mode_counts", {}).items()})
         self._t_start_s = float(acq["t_start_s"])
         self.transitions = [
             AcquisitionTransition(float(d["t_unix_utc_s"]), float(d["t_s"]), int(d["n_updates"]),

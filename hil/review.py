@@ -27,6 +27,8 @@ truth's RSW frame):
 ``time_to_5km_h``           first time after which the RSS stays below 5 km (None if it ends above)
 ``first_below_5km_h``       first time the RSS is below 5 km at all (None if never)
 ``acquisition_exit_h``      when the filter left acquisition mode (None: never in it / never left)
+``mode_counts``             states per mode (acquiring, tracking, lost, reacquiring) over the run
+``n_lost``                  losses of lock the monitor declared (incl. physically impossible states)
 =========================== ===================================================================
 
 ``--plot F.png`` draws RSS and R/A/C with ±3σ over the whole arc, the window shaded (matplotlib, Agg).
@@ -210,6 +212,11 @@ def review_stats(path: str | Path, window_h: tuple[float, float] = DEFAULT_WINDO
             exit_h = float(h["transitions"][0]["t_s"]) / 3600.0
             break
     out["acquisition_exit_h"] = exit_h
+    # ----- modes (hil.estimation.lock): counts of states per mode, losses
+    last = health[-1] if health else {}
+    out["mode_counts"] = dict(last.get("mode_counts") or {})
+    out["n_lost"] = int((last.get("counters") or {}).get("mode_lost", 0)
+                        + (last.get("counters") or {}).get("mode_impossible_state", 0))
     # ----- errors
     keys_km = ("rss_mean_km", "rss_rms_km", "rss_max_km", "radial_max_km", "along_max_km", "cross_max_km",
                "radial_rms_km", "along_rms_km", "cross_rms_km")
@@ -362,6 +369,9 @@ def run(args: argparse.Namespace) -> int:
           f"{st['n_input_rejects']}")
     if st["acquisition_exit_h"] is not None:
         print(f"  acquisition left at    {st['acquisition_exit_h']:.3f} h")
+    if st.get("mode_counts"):
+        counts = ", ".join(f"{k} {v}" for k, v in sorted(st["mode_counts"].items()))
+        print(f"  states by mode         {counts}; losses of lock {st['n_lost']}")
     if "plot" in st:
         print(f"  plot                   {st['plot']}")
     return 0

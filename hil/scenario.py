@@ -596,22 +596,29 @@ class FilterSpec:
     estimate_bias: str = "none"
     initial_position_error_km: tuple[float, float, float] = (300.0, 300.0, 300.0)
     initial_velocity_error_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    sigma_position_km: float = 30.0
-    sigma_velocity_m_s: float = 30.0
-    sigma_bstar: float = 0.001
-    bstar0: float = 0.04
-    process_noise_acc_m_s2: float = 1e-5
+    tuning: str = "derived"
+    sigma_position_km: float | None = None
+    sigma_velocity_m_s: float | None = None
+    sigma_bstar: float | None = None
+    bstar0: float | None = None
+    process_noise_acc_m_s2: float | None = None
     process_noise_bstar: float = 1e-5
     process_noise_bias_nT: float = 0.1
     measurement_noise_nT: float = 20.0
     alpha: float = 1.0
     beta: float = 2.0
-    kappa: float | str = _KAPPA_3_MINUS_L
+    kappa: float | str | None = None
     sigma_bias_nT: float = 50.0
     process_noise_acc_rsw_m_s2: tuple[float, float, float] | None = None
-    gate_nis: float = 25.0
+    gate_nis: float | None = None
     gate_warmup_updates: int = 10
-    acquisition: bool = False
+    acquisition: bool | None = None
+    acquisition_method: str | None = None
+    acquisition_arc_h: float | None = None
+    acquisition_chi2_max: float = 2.0
+    lock_monitor: bool | None = None
+    lock_window_h: float | None = None
+    lock_nis_max: float = 2.0
     acquisition_kappa: float = 0.0
     acquisition_underweight: float = 1.0
     acquisition_exit_sigma_km: float = 5.0
@@ -658,17 +665,20 @@ class FilterSpec:
         c.integer("step_max_hold", lo=1, hi=10**9)
         c.vector("initial_position_error_km", 3, lo=-1e5, hi=1e5)
         c.vector("initial_velocity_error_m_s", 3, lo=-1e5, hi=1e5)
-        c.number("sigma_position_km", lo=0.0, hi=1e5, lo_open=True)
-        c.number("sigma_velocity_m_s", lo=0.0, hi=1e5, lo_open=True)
-        c.number("sigma_bstar", lo=0.0, hi=10.0, lo_open=True)
-        b0 = c.number("bstar0", lo=0.0, hi=10.0)
-        c.number("process_noise_acc_m_s2", lo=0.0, hi=1.0)
+        c.choice("tuning", ("derived", "paper"))
+        c.opt_number("sigma_position_km", lo=0.0, hi=1e5, lo_open=True)
+        c.opt_number("sigma_velocity_m_s", lo=0.0, hi=1e5, lo_open=True)
+        c.opt_number("sigma_bstar", lo=0.0, hi=10.0, lo_open=True)
+        b0 = c.opt_number("bstar0", lo=0.0, hi=10.0)
+        c.opt_number("process_noise_acc_m_s2", lo=0.0, hi=1.0)
         c.number("process_noise_bstar", lo=0.0, hi=1.0)
         c.number("process_noise_bias_nT", lo=0.0, hi=1e4)
         c.number("measurement_noise_nT", lo=0.0, hi=1e5, lo_open=True)
         c.number("alpha", lo=0.0, hi=10.0, lo_open=True)
         c.number("beta", lo=0.0, hi=10.0)
-        if isinstance(self.kappa, str):
+        if self.kappa is None:
+            pass
+        elif isinstance(self.kappa, str):
             if self.kappa != _KAPPA_3_MINUS_L:
                 raise ConfigError(f"filter.kappa = {_show(self.kappa)}: allowed a number or '3-L'",
                                   key="filter.kappa")
@@ -680,9 +690,17 @@ class FilterSpec:
                                   key="filter.kappa")
         c.number("sigma_bias_nT", lo=0.0, hi=1e5, lo_open=True)
         c.opt_vector("process_noise_acc_rsw_m_s2", 3, lo=0.0, hi=1.0)
-        c.number("gate_nis", lo=0.0, lo_open=True, allow_inf=True)
+        c.opt_number("gate_nis", lo=0.0, lo_open=True, allow_inf=True)
         c.integer("gate_warmup_updates", lo=0, hi=10**9)
-        c.boolean("acquisition")
+        if self.acquisition is not None:
+            c.boolean("acquisition")
+        c.opt_choice("acquisition_method", ("batch", "ukf"))
+        c.opt_number("acquisition_arc_h", lo=0.05, hi=48.0)
+        c.number("acquisition_chi2_max", lo=1.0, hi=1e6)
+        if self.lock_monitor is not None:
+            c.boolean("lock_monitor")
+        c.opt_number("lock_window_h", lo=0.05, hi=100.0)
+        c.number("lock_nis_max", lo=1.0, hi=1e6)
         ak = c.number("acquisition_kappa", lo=-1e6, hi=1e6)
         if self.L + ak <= 0.0:
             raise ConfigError(f"filter.acquisition_kappa = {_show(ak)}: L + kappa must be > 0 (L = {self.L})",
@@ -695,7 +713,7 @@ class FilterSpec:
         if not lo < hi:
             raise ConfigError(f"filter.bstar_bounds = {_show([lo, hi])}: need lower < upper",
                               key="filter.bstar_bounds")
-        if self.has_bstar and not lo <= b0 <= hi:
+        if self.has_bstar and b0 is not None and not lo <= b0 <= hi:
             raise ConfigError(f"filter.bstar0 = {_show(b0)}: must lie inside bstar_bounds [{lo:g}, {hi:g}]",
                               key="filter.bstar0")
         c.choice("eop", ("paper", "iers"))
@@ -732,7 +750,18 @@ class FilterSpec:
     def consider_on_at_start(self) -> bool:
         """Consider parameters with their a-priori σ from t = 0 (else the pipeline switches them on after
         ``consider_field_start_h`` and the end of acquisition); False when there are none."""
-        return self.n_consider > 0 and self.consider_field_start_h == 0.0 and not self.acquisition
+        return self.n_consider > 0 and self.consider_field_start_h == 0.0 and not self.acquisition_on
+
+    @property
+    def acquisition_on(self) -> bool:
+        """Whether the filter starts in acquisition mode: ``acquisition``, or when unset the preset's
+        (on for ``tuning = "derived"``, off for ``"paper"``)."""
+        return bool(self.acquisition) if self.acquisition is not None else self.tuning == "derived"
+
+    @property
+    def lock_monitor_on(self) -> bool:
+        """Whether the lock monitor runs: ``lock_monitor``, or when unset the preset's (as above)."""
+        return bool(self.lock_monitor) if self.lock_monitor is not None else self.tuning == "derived"
 
     @property
     def n_consider(self) -> int:
@@ -766,7 +795,9 @@ class FilterSpec:
 
     @property
     def resolved_kappa(self) -> float:
-        """κ as a number: 3 − L for ``"3-L"``."""
+        """κ as a number: 3 − L for ``"3-L"``; unset, the preset's (0 derived, 3 − L paper)."""
+        if self.kappa is None:  # the preset's: 0 derived, 3 − L paper (hil.estimation.tuning)
+            return 0.0 if self.tuning == "derived" else 3.0 - self.L
         if isinstance(self.kappa, str):
             return 3.0 - self.L
         return float(self.kappa)
@@ -799,7 +830,9 @@ class FilterSpec:
 
     @property
     def case_a_bstar_m2_kg(self) -> float:
-        """The fixed (wrong) B* of Case A: bstar0 · (1 + case_a_bstar_error), m²/kg."""
+        """The fixed (wrong) B* of Case A: bstar0 · (1 + case_a_bstar_error), m²/kg (bstar0 resolved)."""
+        if self.bstar0 is None:
+            raise ValueError("filter.bstar0 is not resolved (hil.estimation.tuning.resolve_filter_spec)")
         return self.bstar0 * (1.0 + self.case_a_bstar_error)
 
 

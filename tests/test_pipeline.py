@@ -48,6 +48,7 @@ sample_interval_s = {interval_s}
 perigee_altitude_km = 600.0
 inclination_deg = 98.3
 [filter]
+tuning = "paper"
 measurement = "{measurement}"
 measurement_noise_nT = {NOISE_NT}
 acquisition = {"true" if acquisition else "false"}

@@ -148,12 +148,24 @@ def test_defaults() -> None:
     assert (s.sensor.noise_nT, s.sensor.quantisation_nT, s.sensor.saturation_nT) == (20.0, 0.01, 65000.0)
     f = s.filter
     assert f == FilterSpec()
-    assert (f.process_noise_acc_m_s2, f.process_noise_bstar, f.process_noise_bias_nT) == (1e-5, 1e-5, 0.1)
-    assert (f.sigma_position_km, f.sigma_velocity_m_s, f.sigma_bstar, f.bstar0) == (30.0, 30.0, 0.001, 0.04)
-    assert (f.gate_nis, f.integrator_step_s, f.eop, f.acquisition) == (25.0, 6.0, "paper", False)
+    # tuning keys are unset: hil.estimation.tuning derives them (tests/test_tuning.py)
+    assert f.tuning == "derived"
+    assert (f.process_noise_acc_m_s2, f.process_noise_acc_rsw_m_s2, f.kappa, f.gate_nis) == (None,) * 4
+    assert (f.sigma_position_km, f.sigma_velocity_m_s, f.sigma_bstar, f.bstar0) == (None,) * 4
+    assert (f.process_noise_bstar, f.process_noise_bias_nT) == (1e-5, 0.1)
+    assert (f.integrator_step_s, f.eop, f.acquisition, f.lock_monitor) == (6.0, "paper", None, None)
+    assert f.acquisition_on and f.lock_monitor_on and f.acquisition_method is None
     assert f.acquisition_underweight == 1.0 and f.case_a_bstar_error == 0.2
     assert f.resolved_measurement == "scalar" and f.measurement_dim == 1
-    assert f.case_a_bstar_m2_kg == pytest.approx(0.048)
+    # the paper's preset: the literal tuning (hil.estimation.tuning.PAPER_TUNING)
+    from hil.estimation.tuning import resolve_filter_spec
+
+    p = resolve_filter_spec(parse_scenario({**tomllib.loads(MINIMAL), "filter": {"tuning": "paper"}}))
+    assert (p.process_noise_acc_m_s2, p.process_noise_acc_rsw_m_s2) == (1e-5, None)
+    assert (p.kappa, p.gate_nis) == ("3-L", 25.0)
+    assert (p.sigma_position_km, p.sigma_velocity_m_s, p.sigma_bstar, p.bstar0) == (30.0, 30.0, 0.001, 0.04)
+    assert not p.acquisition_on and not p.lock_monitor_on
+    assert p.case_a_bstar_m2_kg == pytest.approx(0.048)
 
 
 @pytest.mark.parametrize(
@@ -171,10 +183,11 @@ def test_defaults() -> None:
     ],
 )
 def test_dimensions_per_case(dynamics: str, bias: str, n: int, q: int, L: int) -> None:
-    f = FilterSpec(dynamics=dynamics, estimate_bias=bias)
+    f = FilterSpec(dynamics=dynamics, estimate_bias=bias, tuning="paper")
     assert (f.state_dim, f.process_noise_dim, f.L, f.augmented_dim) == (n, q, L, L)
     assert f.n_bias == {"none": 0, "x": 1, "xyz": 3}[bias]
     assert f.resolved_kappa == 3.0 - L
+    assert FilterSpec(dynamics=dynamics, estimate_bias=bias).resolved_kappa == 0.0
     assert f.resolved_measurement == ("scalar" if bias == "none" else "scalar_bias")
 
 

@@ -169,7 +169,10 @@ def build_filter(scenario: Scenario, *, field_nmax: int | None = None) -> Filter
     ``field_nmax``: degree of the filter's IGRF synthesis (default: the file's degree, 13; epochs whose
     model stops at degree 10 hold zeros above it).
     """
-    f = scenario.filter
+    from hil.estimation.tuning import resolve_filter_spec
+
+    f = resolve_filter_spec(scenario)
+    scenario = replace(scenario, filter=f)
     sc = scenario.spacecraft
     ts = filter_timescale(f.eop, scenario.epoch_utc)
     epoch = ts.from_iso(scenario.epoch_utc)
@@ -230,4 +233,4 @@ def build_filter(scenario: Scenario, *, field_nmax: int | None = None) -> Filter
             window=f.step_window, threshold_sigma=f.step_threshold_sigma, release_sigma=f.step_release_sigma,
             max_hold=f.step_max_hold))
     return FilterBundle(scenario, ts, epoch, env, cache, force, igrf, layout, process, measurement, x0, P0,
-                        filt, f.acquisition, f.acquisition_kappa, f.acquisition_underweight)
+                        filt, f.acquisition_on, f.acquisition_kappa, f.acquisition_underweight)

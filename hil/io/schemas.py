@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
+from hil.estimation.lock import MODES
 from hil.pipeline import (
     ErrorRecord,
     FrameRecord,
@@ -113,6 +114,9 @@ _TRANSITION = {"type": "object", "properties": {"t_unix_utc_s": _NUM, "t_s": _NU
                "additionalProperties": False}
 
 #: topic → (schema name, JSON schema)
+#: The filter mode (hil.estimation.lock.MODES).
+_MODE: dict[str, Any] = {"type": "string", "enum": list(MODES)}
+
 SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
     "/can/frames": ("magnav_hil.CanFrame", _obj(
         "CanFrame", "One raw CAN frame as received (classic CAN, 11-bit ID), good or bad.",
@@ -136,7 +140,7 @@ SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
         {"timestamp": _TIME, "epoch_utc": _STR, "time_utc": _ISO, "t_s": _NUM, "counter": _INT,
          "r_j2000_m": _vec(3), "v_j2000_m_s": _vec(3), "bstar_m2_kg": _NNUM, "bias_nT": _vec(),
          "labels": _vec(None, _STR), "n": _INT, "covariance": _vec(), "sigma_pos_m": _NUM,
-         "sigma_vel_m_s": _NUM, "acquisition": _BOOL, "n_updates": _INT, "n_rejected": _INT})),
+         "sigma_vel_m_s": _NUM, "acquisition": _BOOL, "n_updates": _INT, "n_rejected": _INT, "mode": _MODE})),
     "/estimate/residual": ("magnav_hil.Residual", _obj(
         "Residual", "One measurement update: innovation ν = y − ŷ, innovation covariance S (row-major), "
         "NIS = νᵀS⁻¹ν and the gate's decision.",
@@ -144,7 +148,8 @@ SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
          "predicted": _vec(None, _NNUM), "innovation": _vec(None, _NNUM), "S": _vec(None, _NNUM),
          "S_nominal": _vec(None, _NNUM), "nis": _NNUM, "nis_nominal": _NNUM, "dof": _INT, "accepted": _BOOL,
          "reason": _STR, "threshold": _NNUM, "repairs": _vec(None, _REPAIR), "constrained": _BOOL,
-         "sigma_points": _STR, "acquisition": _BOOL, "underweight_p": _NUM, "innovation_scale": _NUM})),
+         "sigma_points": _STR, "acquisition": _BOOL, "underweight_p": _NUM, "innovation_scale": _NUM,
+         "mode": _MODE})),
     "/truth/state": ("magnav_hil.TruthState", _obj(
         "TruthState", "The truth (truth.csv) at a sample time, J2000.",
         {"timestamp": _TIME, "time_utc": _ISO, "t_s": _NUM, "r_j2000_m": _vec(3), "v_j2000_m_s": _vec(3),
@@ -155,14 +160,15 @@ SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
         {"timestamp": _TIME, "time_utc": _ISO, "t_s": _NUM, "t_h": _NUM, "rss_km": _NUM, "radial_km": _NUM,
          "along_km": _NUM, "cross_km": _NUM, "sigma3_radial_km": _NNUM, "sigma3_along_km": _NNUM,
          "sigma3_cross_km": _NNUM, "nees_pos": _NNUM, "nees": _NNUM, "vel_rss_m_s": _NUM,
-         "acquisition": _BOOL})),
+         "acquisition": _BOOL, "mode": _MODE})),
     "/health": ("magnav_hil.Health", _obj(
         "Health", "Pipeline counters, rejects by reason, gate rejections, covariance repairs, latency "
         "(ms, receipt of a sample's last frame → its state record).",
         {"timestamp": _TIME, "time_utc": _NSTR, "event": _STR, "counters": _counts(), "rejects": _counts(),
          "gate_rejects": _counts(), "repairs": _counts(), "flagged": _counts(), "acquisition": _BOOL,
          "transitions": _vec(None, _TRANSITION), "latency_ms": _LATENCY, "latency_total_ms": _LATENCY,
-         "sink_errors": _INT, "wall_elapsed_s": _NUM})),
+         "sink_errors": _INT, "wall_elapsed_s": _NUM, "mode": _MODE, "mode_counts": _counts(),
+         "mode_events": _vec(None, {"type": "object"})})),
 }
 #: The recorded topics, in a stable order.
 TOPICS: tuple[str, ...] = tuple(SCHEMAS)
@@ -276,7 +282,7 @@ def state_message(rec: StateRecord) -> tuple[int, dict[str, Any]]:
         "bstar_m2_kg": _f(rec.bstar_m2_kg), "bias_nT": _nums(rec.bias_nT), "labels": list(rec.labels),
         "n": int(rec.x.shape[0]), "covariance": _nums(rec.P), "sigma_pos_m": rec.sigma_pos_m,
         "sigma_vel_m_s": math.sqrt(max(float(np.trace(rec.P_vv_m2_s2)), 0.0)), "acquisition": rec.acquisition,
-        "n_updates": rec.n_updates, "n_rejected": rec.n_rejected}
+        "n_updates": rec.n_updates, "n_rejected": rec.n_rejected, "mode": rec.mode}
 
 
 def residual_message(rec: ResidualRecord) -> tuple[int, dict[str, Any]]:
@@ -292,7 +298,7 @@ def residual_message(rec: ResidualRecord) -> tuple[int, dict[str, Any]]:
         "threshold": _f(r.threshold),
         "repairs": _clean(repairs), "constrained": bool(r.constrained), "sigma_points": str(r.sigma_points),
         "acquisition": rec.acquisition, "underweight_p": rec.underweight_p,
-        "innovation_scale": rec.innovation_scale}
+        "innovation_scale": rec.innovation_scale, "mode": rec.mode}
 
 
 def truth_message(rec: TruthRecord) -> tuple[int, dict[str, Any]]:
@@ -313,7 +319,7 @@ def error_message(rec: ErrorRecord) -> tuple[int, dict[str, Any]]:
         "rss_km": rec.rss_km, "radial_km": float(e[0]), "along_km": float(e[1]), "cross_km": float(e[2]),
         "sigma3_radial_km": _f(s[0]), "sigma3_along_km": _f(s[1]), "sigma3_cross_km": _f(s[2]),
         "nees_pos": _f(rec.nees_pos), "nees": _f(rec.nees), "vel_rss_m_s": rec.vel_rss_m_s,
-        "acquisition": rec.acquisition}
+        "acquisition": rec.acquisition, "mode": rec.mode}
 
 
 def health_message(rec: HealthRecord) -> tuple[int, dict[str, Any]]:
@@ -325,4 +331,5 @@ def health_message(rec: HealthRecord) -> tuple[int, dict[str, Any]]:
         "repairs": dict(rec.repairs), "flagged": dict(rec.flagged), "acquisition": rec.acquisition,
         "transitions": _clean([tr.to_dict() for tr in rec.transitions]),
         "latency_ms": _clean(dict(rec.latency_ms)), "latency_total_ms": _clean(dict(rec.latency_total_ms)),
-        "sink_errors": rec.sink_errors, "wall_elapsed_s": rec.wall_elapsed_s}
+        "sink_errors": rec.sink_errors, "wall_elapsed_s": rec.wall_elapsed_s, "mode": rec.mode,
+        "mode_counts": dict(rec.mode_counts), "mode_events": _clean(list(rec.mode_events))}

@@ -183,7 +183,8 @@ def state_error(state: StateRecord, r_true_m: FloatArray, v_true_m_s: FloatArray
     else:
         nees = math.nan
     return ErrorRecord(state.t_unix_utc_s, state.t_s, math.sqrt(float(dr @ dr)) / 1000.0, rsw_km, sig3_km,
-                       nees_pos, nees, math.sqrt(float(dv @ dv)), state.acquisition)
+                       nees_pos, nees, math.sqrt(float(dv @ dv)), state.acquisition,
+                       getattr(state, "mode", "acquiring" if state.acquisition else "tracking"))
 
 
 class TruthSink(Sink):

@@ -1,0 +1,263 @@
+"""The mode machine of the orbit filter: acquisition, tracking, loss and re-acquisition.
+
+:class:`ModeController` owns what :mod:`hil.estimation.lock` describes: the mode, the buffer of samples
+of the acquisition arc, the batch fit and the hand-over, the lock monitor and the re-inflation after a
+loss.  The pipeline calls :meth:`ModeController.after_update` once per sample that reached the filter and
+publishes the mode it returns with the state.  Everything here is deterministic and lives in
+:meth:`ModeController.to_dict` (the service's resume snapshot).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from hil.estimation.batch import BatchSample, BatchSolution, batch_fit
+from hil.estimation.gating import REASON_STEP, GateConfig
+from hil.estimation.lock import LockMonitor, physically_possible
+from hil.estimation.ukf import FilterState
+
+__all__ = ["HANDOVER_INFLATION", "REACQUIRE_SIGMA_M", "ModeController", "ModeEvent"]
+
+FloatArray = NDArray[np.float64]
+
+#: Variance factor on the batch covariance at the hand-over (the fit has no process noise).
+HANDOVER_INFLATION = 4.0
+#: Position σ of the re-acquisition prior, m (the supported initial-error envelope); velocity n·σ.
+REACQUIRE_SIGMA_M = 1.0e6
+#: A prior σ_pos from which a failed single-start fit is repeated from several starting points, m.
+MULTI_START_MIN_SIGMA_M = 50e3
+#: The arc may grow to this multiple of ``acquisition_arc_h`` before it restarts.
+ARC_GROWTH = 2.0
+
+
+@dataclass(frozen=True, slots=True)
+class ModeEvent:
+    """A change of mode: ``kind`` (``handover``, ``batch_rejected``, ``acquisition_exit``, ``lost``,
+    ``impossible_state``, ``arc_restart``), at filter time ``t_s``, with a short ``detail``."""
+
+    kind: str
+    t_s: float
+    detail: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"kind": self.kind, "t_s": self.t_s, "detail": self.detail}
+
+
+class ModeController:
+    """See the module docstring.  ``bundle``: :class:`~hil.estimation.setup.FilterBundle`;
+    ``fs``: its resolved :class:`~hil.scenario.FilterSpec`; ``period_s``: the nominal orbital period;
+    ``sample_interval_s``: the nominal cadence."""
+
+    def __init__(self, bundle: Any, fs: Any, period_s: float, sample_interval_s: float) -> None:
+        self.bundle = bundle
+        self.fs = fs
+        f = bundle.filter
+        self.filter = f
+        self.layout = bundle.layout
+        self.method = fs.acquisition_method if fs.acquisition_on else "none"
+        self.period_s = float(period_s)
+        dt = max(float(sample_interval_s), 1e-3)
+        self.monitor: LockMonitor | None = None
+        if fs.lock_monitor_on:
+            win_h = fs.lock_window_h if fs.lock_window_h is not None else self.period_s / 3600.0
+            self.monitor = LockMonitor(window=int(round(win_h * 3600.0 / dt)), nis_max=fs.lock_nis_max)
+        arc_h = fs.acquisition_arc_h if fs.acquisition_arc_h is not None else 2.0 * self.period_s / 3600.0
+        self.arc_s = arc_h * 3600.0
+        self._gate = f.gate
+        self.mode = "acquiring" if fs.acquisition_on else "tracking"
+        self.handed_over = False
+        self.n_below = 0
+        self.t_start_s = float(f.t_s)
+        self.arc_start: FilterState = f.state
+        self.buffer: list[tuple[float, list[float], list[float] | None, float]] = []
+        self.events: list[ModeEvent] = []
+        self.last_batch: BatchSolution | None = None
+        n_mot = 2.0 * math.pi / self.period_s
+        P0 = np.array(getattr(bundle, "P0", f.P), dtype=np.float64)
+        rs, vs = self.layout.r, self.layout.v
+        self._reacquire_var = (max(REACQUIRE_SIGMA_M, math.sqrt(float(P0[0, 0]))) ** 2,
+                               max(n_mot * REACQUIRE_SIGMA_M, math.sqrt(float(P0[3, 3]))) ** 2)
+        self._rs, self._vs = rs, vs
+        self._good: tuple[float, FloatArray, FloatArray] = (float(f.t_s), np.asarray(f.x), np.asarray(f.P))
+        self.apply()
+
+    # ------------------------------------------------------------------ state
+    @property
+    def acquiring(self) -> bool:
+        """True in ``acquiring`` and ``reacquiring`` (and for the one ``lost`` record before it)."""
+        return self.mode != "tracking"
+
+    def apply(self) -> None:
+        """Put the mode's settings on the filter: κ, underweighting, the gate, the step detector."""
+        f, fs = self.filter, self.fs
+        acq = self.acquiring
+        if f.step_detector is not None:
+            f.step_detector.armed = not acq
+        if hasattr(f, "set_scaling"):
+            f.set_scaling(kappa=fs.acquisition_kappa if acq else fs.kappa)
+        f.underweight_p = (fs.acquisition_underweight - 1.0) if acq else 0.0
+        if self.monitor is not None:  # with a monitor the gate is for outliers while tracking only
+            f.gate = self._gate if not acq else GateConfig(enabled=False,
+                                                            warmup_updates=self._gate.warmup_updates)
+
+    # ---------------------------------------------------------------- per step
+    def after_update(self, t_s: float, y: FloatArray, q: FloatArray | None, res: Any,
+                     sigma_pos_m: float) -> tuple[str, ModeEvent | None]:
+        """Book one update; returns the mode of this sample's state record and the event, if any.
+
+        ``y`` (m,) the measurement, ``q`` the attitude it was bound to (None: none), ``res`` the
+        filter's update result, ``sigma_pos_m`` = √trace P_rr after it.
+        """
+        f = self.filter
+        if not physically_possible(f.x, f.P, self._rs):
+            return "lost", self._lose(t_s, "impossible_state", "state not finite or |r| outside [R⊕, 10 R⊕]",
+                                      impossible=True)
+        self._good = (float(t_s), f.x, f.P)  # read-only arrays, never modified in place: no copy
+        if self.monitor is not None and res.reason != REASON_STEP:
+            self.monitor.add(res.nis_nominal, int(res.dof))
+        if self.mode == "tracking":
+            if self.monitor is not None and self.monitor.lost:
+                return "lost", self._lose(t_s, "lost", f"window mean NIS/dof {self.monitor.mean:.2f} > "
+                                                       f"{self.monitor.nis_max:g}")
+            return "tracking", None
+        event: ModeEvent | None = None
+        if self.method == "batch" and not self.handed_over:
+            self.buffer.append((float(t_s), [float(v) for v in y],
+                                None if q is None else [float(v) for v in q], self._r_nT2()))
+            if t_s - self.arc_start.t_s >= self.arc_s:
+                event = self._try_batch(t_s)
+                sigma_pos_m = math.sqrt(max(float(np.trace(np.asarray(f.P)[self._rs, self._rs])), 0.0))
+        mode = self.mode
+        if self.method != "batch" or self.handed_over:
+            if sigma_pos_m < self.fs.acquisition_exit_sigma_km * 1000.0:
+                self.n_below += 1
+            else:
+                self.n_below = 0
+            elapsed_h = (t_s - self.t_start_s) / 3600.0
+            consistent = self.monitor is None or self.monitor.consistent
+            if (self.n_below >= self.fs.acquisition_exit_updates and elapsed_h >= self.fs.acquisition_min_h
+                    and consistent):
+                self.mode = "tracking"
+                self.apply()
+                detail = (f"σ_pos {sigma_pos_m / 1000.0:.3f} km" + ("" if self.monitor is None else
+                          f", NIS/dof {self.monitor.recent_mean(self.monitor.exit_window):.2f}"))
+                event = ModeEvent("acquisition_exit", float(t_s), detail)
+                self.events.append(event)
+        return mode, event
+
+    def _r_nT2(self) -> float:
+        s = float(self.fs.measurement_noise_nT)
+        return s * s
+
+    # ---------------------------------------------------------------- batch
+    def _samples(self) -> list[BatchSample]:
+        meas = self.bundle.measurement
+        out = []
+        for t, y, q, r2 in self.buffer:
+            model = meas.for_sample(None if q is None else np.asarray(q))
+            out.append(BatchSample(t, np.asarray(y, dtype=np.float64), model, r2))
+        return out
+
+    def _try_batch(self, t_now: float) -> ModeEvent:
+        st = self.arc_start
+        samples = self._samples()
+        sigma0 = math.sqrt(float(np.asarray(st.P)[0, 0]))
+        sol = batch_fit(self.bundle.process, self.layout, samples, st.t_s, np.asarray(st.x), np.asarray(st.P))
+        if sol.chi2_dof > self.fs.acquisition_chi2_max and sigma0 >= MULTI_START_MIN_SIGMA_M:
+            # the prior's basin did not explain the data: start also from ± σ/2 along and across the track
+            sol = batch_fit(self.bundle.process, self.layout, samples, st.t_s, np.asarray(st.x),
+                            np.asarray(st.P), start_sigma_m=0.5 * sigma0)
+        self.last_batch = sol
+        if sol.chi2_dof <= self.fs.acquisition_chi2_max:
+            self._handover(sol)
+            sig_km = math.sqrt(float(np.trace(sol.P0[:3, :3]))) / 1e3
+            ev = ModeEvent("handover", float(t_now), f"batch χ²/dof {sol.chi2_dof:.2f} over {sol.n_samples} "
+                                                      f"samples, σ_pos {sig_km:.2f} km")
+        elif t_now - st.t_s >= ARC_GROWTH * self.arc_s:
+            f = self.filter
+            self.arc_start = self._inflated(f.state)
+            self.filter.set_state(self.arc_start)
+            self.buffer = []
+            ev = ModeEvent("arc_restart", float(t_now), f"batch χ²/dof {sol.chi2_dof:.2f} > "
+                                                         f"{self.fs.acquisition_chi2_max:g}; arc restarted")
+        else:
+            ev = ModeEvent("batch_rejected", float(t_now), f"batch χ²/dof {sol.chi2_dof:.2f} > "
+                                                            f"{self.fs.acquisition_chi2_max:g}; arc extended")
+        self.events.append(ev)
+        return ev
+
+    def _handover(self, sol: BatchSolution) -> None:
+        """Restart the filter from the fit: its state and covariance at the arc's start, propagated by the
+        filter's own prediction (dynamics and process noise) to the present.  The fit already holds the
+        information of every buffered sample, so they are not filtered again."""
+        f = self.filter
+        now = f.state
+        P = np.array(sol.P0, dtype=np.float64)
+        k = np.arange(6)
+        P[np.ix_(k, k)] *= HANDOVER_INFLATION
+        f.set_state(FilterState(sol.t0_s, sol.x0, P, now.n_updates, now.n_rejected, 0, now.step_detector))
+        if now.t_s > sol.t0_s:
+            f.predict(now.t_s)
+        self.handed_over = True
+        self.apply()
+        if self.monitor is not None:
+            self.monitor.reset()
+        self.buffer = []
+        self.n_below = 0
+
+    # ---------------------------------------------------------------- loss
+    def _inflated(self, st: FilterState) -> FilterState:
+        """``st`` with its position/velocity covariance replaced by the re-acquisition prior."""
+        P = np.array(st.P, dtype=np.float64)
+        P[0:6, :] = 0.0
+        P[:, 0:6] = 0.0
+        vr, vv = self._reacquire_var
+        P[0:3, 0:3] = np.eye(3) * vr
+        P[3:6, 3:6] = np.eye(3) * vv
+        return FilterState(st.t_s, st.x, P, st.n_updates, st.n_rejected, 0, st.step_detector)
+
+    def _lose(self, t_s: float, kind: str, detail: str, impossible: bool = False) -> ModeEvent:
+        f = self.filter
+        st = f.state
+        if impossible:  # restart from the last possible state (propagated no further) rather than garbage
+            t_good, x_good, P_good = self._good
+            st = FilterState(t_good, x_good, P_good, st.n_updates, st.n_rejected, 0, st.step_detector)
+        new = self._inflated(st)
+        f.set_state(new)
+        self.arc_start = new
+        self.buffer = []
+        self.handed_over = False
+        self.n_below = 0
+        self.t_start_s = float(t_s)
+        if self.monitor is not None:
+            self.monitor.reset()
+        self.mode = "reacquiring"
+        self.apply()
+        ev = ModeEvent(kind, float(t_s), detail)
+        self.events.append(ev)
+        return ev
+
+    # ---------------------------------------------------------------- resume
+    def to_dict(self) -> dict[str, Any]:
+        return {"mode": self.mode, "handed_over": self.handed_over, "n_below": self.n_below,
+                "t_start_s": self.t_start_s, "arc_start": self.arc_start.to_dict(), "buffer": self.buffer,
+                "events": [e.to_dict() for e in self.events],
+                "monitor": None if self.monitor is None else self.monitor.to_dict()}
+
+    def load(self, d: dict[str, Any]) -> None:
+        self.mode = str(d["mode"])
+        self.handed_over = bool(d["handed_over"])
+        self.n_below = int(d["n_below"])
+        self.t_start_s = float(d["t_start_s"])
+        self.arc_start = FilterState.from_dict(d["arc_start"])
+        self.buffer = [(float(t), [float(v) for v in y], None if q is None else [float(v) for v in q],
+                        float(r)) for t, y, q, r in d["buffer"]]
+        self.events = [ModeEvent(str(e["kind"]), float(e["t_s"]), str(e["detail"])) for e in d["events"]]
+        if self.monitor is not None:
+            self.monitor.load(d.get("monitor"))
+        self.apply()

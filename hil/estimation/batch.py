@@ -1,0 +1,207 @@
+"""Batch least-squares orbit determination over a buffered arc: the acquisition that hands over to the UKF.
+
+A sequential filter started far from the truth (hundreds of km, hundreds of m/s) linearises — or, for the
+UKF, spreads its sigma points — around a wrong orbit; with a scalar |B| it can then settle on a nearby
+wrong orbit with a small covariance.  A batch fit does not have that failure: it re-linearises the whole
+arc around each iterate, and its residuals say at the end whether the fit explains the data.
+
+:func:`batch_fit` solves, for the state ``x(t₀)`` at the arc's epoch (position, velocity and, where the
+filter has them, the magnetometer biases; B* and every other state held at their prior),
+
+    min  Σₖ (yₖ − h(φ(t₀→tₖ; x), tₖ))² / σ_η²  +  (x − x̄)ᵀ P̄⁻¹ (x − x̄)
+
+with Levenberg–Marquardt, where φ is the filter's own process model without noise and h its measurement
+model (so the hand-over is exactly to the filter's models).  The Jacobian is by forward differences, and
+every start and every difference column is propagated *together* through one call of the compiled RK4
+kernel per sample (:meth:`~hil.estimation.orbit_process.OrbitProcessModel.propagate`), never a Python loop
+over states.
+
+The arc is lengthened in stages (:data:`ARC_FRACTIONS` of the arc): a short arc's cost is nearly quadratic
+even from a large error, and each stage starts from the previous solution, so the long arc — which fixes
+the period and the plane — is entered near its minimum.  Several starting points (the prior mean and the
+prior mean displaced by ±``start_sigma`` along and across the track) are solved side by side and the one
+with the smallest cost wins; its normalised cost ``χ²/dof`` is the consistency measure the caller tests.
+
+The result's covariance is the Gauss–Newton one, ``(JᵀWJ + P̄⁻¹)⁻¹``, of the parameters, at ``t₀``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from hil.physics.orbits import rsw_matrix
+
+__all__ = ["ARC_FRACTIONS", "BatchSample", "BatchSolution", "batch_fit"]
+
+FloatArray = NDArray[np.float64]
+
+#: Arc stages, as fractions of the buffered arc: each stage fits the samples up to that fraction.
+ARC_FRACTIONS: tuple[float, ...] = (0.15, 0.35, 0.65, 1.0)
+#: Forward-difference steps: position m, velocity m/s, bias nT.
+_STEP_R_M, _STEP_V_M_S, _STEP_BIAS_NT = 20.0, 0.02, 0.5
+
+
+@dataclass(frozen=True, slots=True)
+class BatchSample:
+    """One buffered measurement: filter time ``t_s`` (s), ``y`` (m,) (nT), the bound measurement
+    ``model`` (its ``predict(X (N, n), t_s) -> (N, m)``) and the noise variance ``r_nT2`` (nT²)."""
+
+    t_s: float
+    y: FloatArray
+    model: Any
+    r_nT2: float
+
+
+@dataclass(frozen=True, slots=True)
+class BatchSolution:
+    """The winning fit: ``x0`` (n,) and ``P0`` (n, n) at ``t0_s``; ``chi2_dof`` = the data part of the
+    cost over (number of residuals − parameters); ``rms_residual_nT``; ``n_samples`` used;
+    ``iterations`` (all stages); ``start`` index of the winning starting point; ``costs`` per start."""
+
+    t0_s: float
+    x0: FloatArray
+    P0: FloatArray
+    chi2_dof: float
+    rms_residual_nT: float
+    n_samples: int
+    iterations: int
+    start: int
+    costs: tuple[float, ...]
+
+
+def _parameter_index(layout: Any) -> NDArray[np.int64]:
+    idx = list(range(6))
+    b = layout.bias
+    idx.extend(range(b.start, b.stop))
+    return np.asarray(idx, dtype=np.int64)
+
+
+def _steps(layout: Any) -> FloatArray:
+    n_b = layout.bias.stop - layout.bias.start
+    return np.asarray([_STEP_R_M] * 3 + [_STEP_V_M_S] * 3 + [_STEP_BIAS_NT] * n_b, dtype=np.float64)
+
+
+def _residuals(process: Any, t0_s: float, X0: FloatArray, samples: Sequence[BatchSample]) -> FloatArray:
+    """Whitened residuals (N, K·m) of every state of ``X0`` (N, n) over ``samples``; non-finite → 1e6."""
+    n_states = X0.shape[0]
+    w = np.zeros((n_states, process.layout.q))
+    X = X0
+    t = t0_s
+    out = []
+    for s in samples:
+        if s.t_s > t:
+            X = process.propagate(X, w, t, s.t_s)
+            t = s.t_s
+        yp = np.asarray(s.model.predict(X, s.t_s), dtype=np.float64).reshape(n_states, -1)
+        out.append((s.y[None, :] - yp) / math.sqrt(s.r_nT2))
+    res = np.concatenate(out, axis=1)
+    res[~np.isfinite(res)] = 1e6
+    return res
+
+
+def batch_fit(process: Any, layout: Any, samples: Sequence[BatchSample], t0_s: float, x_prior: FloatArray,
+              P_prior: FloatArray, *, start_sigma_m: float = 0.0, max_iter: int = 12,
+              max_samples: int = 120) -> BatchSolution:
+    """Fit ``x(t0_s)`` to ``samples`` (sorted by time, all ≥ ``t0_s``); see the module docstring.
+
+    ``x_prior`` (n,), ``P_prior`` (n, n): the a-priori state at ``t0_s`` and its covariance (its
+    position/velocity/bias block regularises the fit; every other state is held at ``x_prior``).
+    ``start_sigma_m``: displacement of the extra starting points along and across the track (0: one
+    start).  ``max_samples``: the arc is thinned evenly to at most this many samples.
+    """
+    if not samples:
+        raise ValueError("batch_fit needs at least one sample")
+    if len(samples) > max_samples:
+        keep = np.unique(np.linspace(0, len(samples) - 1, max_samples).round().astype(int))
+        samples = [samples[i] for i in keep]
+    pidx = _parameter_index(layout)
+    p = pidx.size
+    steps = _steps(layout)
+    x_prior = np.asarray(x_prior, dtype=np.float64)
+    Pp = np.asarray(P_prior, dtype=np.float64)[np.ix_(pidx, pidx)]
+    Pp_inv = np.linalg.inv(Pp)
+    # starting points: the prior, then ± start_sigma along and across the track
+    starts = [x_prior.copy()]
+    if start_sigma_m > 0.0:
+        M = rsw_matrix(x_prior[0:3], x_prior[3:6])
+        for axis in (1, 2):
+            for sign in (1.0, -1.0):
+                x = x_prior.copy()
+                x[0:3] += sign * start_sigma_m * M[axis]
+                starts.append(x)
+    n_start = len(starts)
+    xs = np.array(starts)
+    m_total = 0
+    iterations = 0
+    times = np.array([s.t_s for s in samples])
+    span = max(times[-1] - t0_s, 1e-9)
+    sig_p = np.sqrt(np.diag(Pp))
+    best_x = xs.copy()
+    best_cost = np.full(n_start, np.inf)
+    A_best = np.zeros((n_start, p, p))
+    g_best = np.zeros((n_start, p))
+    for frac in ARC_FRACTIONS:
+        arc = [s for s, t in zip(samples, times, strict=True) if t - t0_s <= frac * span + 1e-9]
+        if len(arc) < 3:
+            continue
+        lam = np.full(n_start, 1e-3)
+        best_cost[:] = np.inf       # a new arc: costs are not comparable with the previous stage's
+        xs = best_x.copy()
+        for _ in range(max_iter):
+            iterations += 1
+            # every start and every difference column in one batch: (n_start·(1+p), n)
+            X = np.repeat(xs, 1 + p, axis=0)
+            for k in range(n_start):
+                X[k * (1 + p) + 1 + np.arange(p), pidx] += steps
+            res = _residuals(process, t0_s, X, arc)
+            m_total = res.shape[1]
+            done = True
+            for k in range(n_start):
+                r0 = res[k * (1 + p)]
+                dp = xs[k, pidx] - x_prior[pidx]
+                c = float(r0 @ r0 + dp @ Pp_inv @ dp)
+                if c < best_cost[k]:       # accept: linearise here, relax the damping
+                    rel = (best_cost[k] - c) / max(c, 1.0)
+                    best_cost[k], best_x[k] = c, xs[k]
+                    # ∂r/∂p (p, m) by forward differences
+                    J = (res[k * (1 + p) + 1: (k + 1) * (1 + p)] - r0[None, :]) / steps[:, None]
+                    A_best[k] = J @ J.T + Pp_inv
+                    g_best[k] = -(J @ r0) - Pp_inv @ dp
+                    lam[k] = max(lam[k] / 5.0, 1e-7)
+                    if rel > 1e-4:
+                        done = False
+                else:                      # reject: back to the best iterate, damp harder
+                    lam[k] = min(lam[k] * 10.0, 1e7)
+                    if lam[k] < 1e7:
+                        done = False
+                A = A_best[k] + lam[k] * np.diag(np.diag(A_best[k]))
+                try:
+                    delta = np.linalg.solve(A, g_best[k])
+                except np.linalg.LinAlgError:
+                    delta = np.zeros(p)
+                xs[k] = best_x[k]
+                xs[k, pidx] += delta
+                if np.any(np.abs(delta) > 1e-4 * sig_p + 0.01 * steps):
+                    done = False
+            if done:
+                break
+    cost = best_cost
+    prev_xs = best_x
+    best = int(np.argmin(cost))
+    x0 = prev_xs[best].copy()
+    m = max(m_total, 1)
+    data_chi2 = cost[best] - float((x0[pidx] - x_prior[pidx]) @ Pp_inv @ (x0[pidx] - x_prior[pidx]))
+    chi2_dof = max(data_chi2, 0.0) / max(m - p, 1)
+    rms = math.sqrt(max(data_chi2, 0.0) / m * float(np.mean([s.r_nT2 for s in samples])))
+    P0 = np.array(P_prior, dtype=np.float64)
+    P0[pidx, :] = 0.0
+    P0[:, pidx] = 0.0
+    P0[np.ix_(pidx, pidx)] = np.linalg.inv(A_best[best])
+    return BatchSolution(float(t0_s), x0, P0, float(chi2_dof), float(rms), len(samples), iterations, best,
+                         tuple(float(c) for c in cost))

@@ -1,0 +1,219 @@
+"""Lock integrity: the windowed NIS monitor, batch acquisition, loss, re-acquisition, modes on the bus."""
+
+from __future__ import annotations
+
+import math
+import socket
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from hil.estimation.batch import BatchSample, batch_fit
+from hil.estimation.lock import MODES, NIS_CLIP, LockMonitor, physically_possible
+from hil.estimation.setup import build_filter
+from hil.estimation.ukf import FilterState
+from hil.io.frames_source import iter_frames
+from hil.io.truth import TruthSink, TruthTable
+from hil.pipeline import Pipeline, Sink
+from hil.scenario import load_scenario
+
+#: 12 h at 30 s, 600 km, i = 60°, started 520 km and 200 m/s off in a direction of no particular meaning.
+SCENARIO = """
+name = "lock-600km"
+epoch = "1999-06-01T00:00:00Z"
+duration_h = 12.0
+sample_interval_s = 30.0
+[orbit]
+perigee_altitude_km = 600.0
+eccentricity = 0.004
+inclination_deg = 60.0
+raan_deg = 40.0
+arg_perigee_deg = 10.0
+true_anomaly_deg = 250.0
+[sensor]
+noise_nT = 20.0
+seed = 5
+[filter]
+initial_position_error_km = [-300.0, 250.0, 340.0]
+initial_velocity_error_m_s = [120.0, -100.0, 120.0]
+measurement_noise_nT = 20.0
+"""
+JUMP_AT_H = 6.0
+JUMP_M = 300e3
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from firmware_sim.generate import generate
+
+    d = tmp_path_factory.mktemp("lock")
+    (d / "sc.toml").write_text(SCENARIO)
+    generate(d / "sc.toml", d / "rec", quiet=True)
+    return d / "rec"
+
+
+# ------------------------------------------------------------------------------------ the monitor
+
+
+def test_one_outlier_does_not_trip_the_monitor_a_sustained_bias_does() -> None:
+    rng = np.random.default_rng(1)
+    m = LockMonitor(window=200)
+    for _ in range(400):
+        m.add(float(rng.chisquare(1)), 1)
+    assert not m.lost and m.consistent and abs(m.mean - 1.0) < 0.4
+    before = m.mean
+    m.add(1e9, 1)  # a wild outlier: clipped, so it moves the mean by at most NIS_CLIP / window
+    assert not m.lost and m.mean - before <= NIS_CLIP / 200 + 1e-12
+    for _ in range(200):  # innovations at 1.8σ on average: a filter off by about its own noise
+        m.add(float(rng.chisquare(1)) * 3.3, 1)
+    assert m.lost and not m.consistent
+    m.reset()
+    assert m.n == 0 and not m.lost
+
+
+def test_impossible_states() -> None:
+    r = slice(0, 3)
+    P = np.eye(6)
+    assert physically_possible(np.array([7e6, 0, 0, 0, 7.5e3, 0.0]), P, r)
+    assert not physically_possible(np.array([6e6, 0, 0, 0, 7.5e3, 0.0]), P, r)       # below the surface
+    assert not physically_possible(np.array([7e7, 0, 0, 0, 7.5e3, 0.0]), P, r)       # beyond 10 R⊕
+    assert not physically_possible(np.array([7e6, 0, math.nan, 0, 7.5e3, 0.0]), P, r)
+    P_bad = P.copy()
+    P_bad[1, 1] = math.inf
+    assert not physically_possible(np.array([7e6, 0, 0, 0, 7.5e3, 0.0]), P_bad, r)
+
+
+# ------------------------------------------------------------------------------- batch acquisition
+
+
+def _samples(rec: Path, hours: float) -> tuple[Any, list[BatchSample]]:
+    sc = load_scenario(rec / "scenario.toml")
+    b = build_filter(sc)
+
+    class Grab(Sink):
+        def __init__(self) -> None:
+            self.s: list[BatchSample] = []
+
+        def on_sample(self, r: Any) -> None:
+            if r.t_s <= hours * 3600.0:
+                y = np.array([float(np.linalg.norm(r.sample.b_body_nT))])
+                self.s.append(BatchSample(r.t_s, y, b.measurement.for_sample(None), 400.0))
+
+    g = Grab()
+    p = Pipeline(build_filter(sc), sc, [g], rx_is_mission_time=True)
+    for ev in iter_frames(rec / "frames.log"):
+        if g.s and g.s[-1].t_s >= hours * 3600.0:
+            break
+        p.on_frame(*ev)
+    return b, g.s
+
+
+def test_batch_fit_finds_the_orbit_from_500_km_and_says_how_well(recording: Path) -> None:
+    b, samples = _samples(recording, 3.2)
+    table = TruthTable.from_csv(recording / "truth.csv")
+    r_true, v_true, _ = table.state_at(float(b.unix_from_t_s(0.0)))
+    sol = batch_fit(b.process, b.layout, samples, 0.0, b.x0, b.P0)
+    err = sol.x0[:3] - r_true
+    assert np.linalg.norm(b.x0[:3] - r_true) > 500e3
+    # the fit explains the data: χ²/dof of a consistent fit is 1 ± √(2/dof) (dof ≈ 200)
+    assert 0.7 < sol.chi2_dof < 1.5
+    # and its covariance covers its error (NEES of 3 position axes below the 99.9 % point of χ²₃ = 16.3)
+    nees = float(err @ np.linalg.solve(sol.P0[:3, :3], err))
+    assert nees < 16.3, (np.linalg.norm(err), nees)
+    assert np.linalg.norm(err) < 20e3
+
+
+# ---------------------------------------------------- loss, re-acquisition, mode on the zenoh bus
+
+
+class Track(Sink):
+    def __init__(self) -> None:
+        self.t_h: list[float] = []
+        self.mode: list[str] = []
+        self.rss_km: list[float] = []
+        self.health: list[Any] = []
+
+    def on_state(self, rec: Any) -> None:
+        self.t_h.append(rec.t_s / 3600.0)
+        self.mode.append(rec.mode)
+
+    def on_error(self, rec: Any) -> None:
+        self.rss_km.append(rec.rss_km)
+
+    def on_health(self, rec: Any) -> None:
+        self.health.append(rec)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.mark.slow
+def test_a_300_km_jump_is_detected_reacquired_and_the_mode_is_on_the_bus(recording: Path) -> None:
+    from hil.io.zenoh_io import ZenohSink, ZenohWatcher, zenoh_config
+
+    sc = load_scenario(recording / "scenario.toml")
+    ep = f"tcp/127.0.0.1:{_free_port()}"
+    got: list[str] = []
+    lock = threading.Lock()
+
+    def on_state(rec: dict[str, Any]) -> None:
+        with lock:
+            got.append(rec["mode"])
+
+    zs = ZenohSink(zenoh_config(listen=[ep]), sc.name)
+    watcher = ZenohWatcher(zenoh_config(connect=[ep], role="watch"), sc.name, on_state=on_state)
+    try:
+        deadline = time.monotonic() + 20.0
+        while not zs.has_subscribers("state") and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert zs.has_subscribers("state")
+        track = Track()
+        bundle = build_filter(sc)
+        truth = TruthSink(TruthTable.from_csv(recording / "truth.csv"), [track])
+        pipe = Pipeline(bundle, sc, [track, truth, zs], rx_is_mission_time=True)
+        jumped_at = None
+        for ev in iter_frames(recording / "frames.log"):
+            pipe.on_frame(*ev)
+            if jumped_at is None and track.t_h and track.t_h[-1] >= JUMP_AT_H:
+                assert track.mode[-1] == "tracking", "not tracking before the jump"
+                st = bundle.filter.state
+                x = np.array(st.x)
+                x[0:3] += JUMP_M * np.array([0.6, 0.0, 0.8])
+                bundle.filter.set_state(FilterState(st.t_s, x, st.P, st.n_updates, st.n_rejected))
+                jumped_at = len(track.mode)
+        pipe.close()
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline:
+            with lock:
+                if len(got) >= len(track.mode):
+                    break
+            time.sleep(0.05)
+    finally:
+        watcher.close()
+        zs.close()
+    assert jumped_at is not None
+    modes = track.mode
+    assert set(modes) <= set(MODES)
+    t = np.array(track.t_h)
+    # detected within one orbital period (97 min) of the jump, as "lost" on exactly one state
+    lost = [i for i, m in enumerate(modes) if m == "lost"]
+    assert len(lost) == 1 and lost[0] > jumped_at and t[lost[0]] - t[jumped_at] < 97.0 / 60.0
+    # then re-acquisition, then tracking again, with the error back below 5 km by the end
+    after = modes[lost[0] + 1:]
+    assert after[0] == "reacquiring" and after[-1] == "tracking"
+    assert np.all(np.array(track.rss_km[-60:]) < 5.0), track.rss_km[-60:]
+    # every state reached the subscriber with its mode, in order
+    with lock:
+        assert got == modes
+    # /health carried the loss as an event and counts the modes
+    ev = [h for h in track.health if h.event == "lost"]
+    assert len(ev) == 1 and ev[0].mode == "reacquiring"
+    final = track.health[-1]
+    assert sum(final.mode_counts.values()) == len(modes) and final.mode_counts["lost"] == 1
