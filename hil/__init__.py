@@ -12,3 +12,7 @@ Layers (guarded by ``tests/test_layers.py``)::
 """
 
 __version__ = "0.1.0"
+
+from hil._jit_cache import ensure_writable_cache as _ensure_writable_cache
+
+_ensure_writable_cache()
