@@ -473,6 +473,7 @@ class Pipeline:
         self._last_counter: int | None = None
         self._resumed_counter_check = False
         self._tag_unix: float | None = None
+        self._restored_t_unix: float | None = None  # the last time tag of a restored snapshot
         self._tag_rx = 0.0
         self._last_rx = 0.0
         self._since_health = 0
@@ -825,7 +826,8 @@ class Pipeline:
             "missing_samples": self.assembler.n_missing_samples + self._missing_before_restore,
             "last_t_ms": self._last_t_ms,
             "last_counter": self._last_counter,
-            "last_t_unix_utc_s": None if self.last_state is None else self.last_state.t_unix_utc_s,
+            "last_t_unix_utc_s": (self._restored_t_unix if self.last_state is None
+                                  else self.last_state.t_unix_utc_s),
         }
 
     def restore(self, snap: dict[str, Any]) -> None:
@@ -866,6 +868,8 @@ class Pipeline:
         self._resumed_counter_check = self._last_counter is not None
         if snap.get("last_t_unix_utc_s") is not None:
             self._tag_unix = float(snap["last_t_unix_utc_s"])
+        t_last = snap.get("last_t_unix_utc_s")
+        self._restored_t_unix = None if t_last is None else float(t_last)
         self._apply_mode()
 
 

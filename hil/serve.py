@@ -64,10 +64,15 @@ The MCAP is flushed only at *checkpoints*, and every checkpoint first writes the
 :data:`SNAPSHOT_SCHEMA`) and then closes the chunk.  A checkpoint is taken right after a sample's
 state was recorded (so between two samples, the point where :meth:`Pipeline.restore` continues
 bit-identically) once ``--snapshot-every`` samples (default :data:`DEFAULT_SNAPSHOT_EVERY`) or
-:data:`FLUSH_INTERVAL_S` of wall time have passed since the last one; besides, once the bus has been
-quiet for :data:`FLUSH_INTERVAL_S`, after :data:`JUNK_FLUSH_INTERVAL_S` when only bad frames arrive,
-and at the end.  So a SIGKILL leaves a file whose readable part (its completed
-chunks, :func:`hil.io.mcap_sink.read_mcap`) ends with a snapshot taken after the last sample it
+:data:`FLUSH_INTERVAL_S` of wall time have passed since the last one, and right after the first
+sample; besides, at the start (before the ready line, so a kill at any later moment leaves a file
+``--resume`` continues: one killed before its first sample starts over from the scenario's initial
+state), once the bus has been quiet for :data:`FLUSH_INTERVAL_S`, after
+:data:`JUNK_FLUSH_INTERVAL_S` when only bad frames arrive, and at the end.  Every snapshot carries
+the time of the filter state it holds (the last processed time tag, also while a resumed run is
+still skipping; the scenario epoch before the first sample) as ``time_utc`` and as its log time.
+So a SIGKILL leaves a file whose readable part (its completed chunks,
+:func:`hil.io.mcap_sink.read_mcap`) ends with a snapshot taken after the last sample it
 holds: the old file and the resumed run's new file together hold every record once.  (Only a chunk
 the mcap writer closes on its own, above 32 MiB, or a checkpoint while the bus carries nothing but
 bad frames can break this; the resumed run then repeats a few records, never a filter step.)
@@ -77,7 +82,9 @@ pipeline from it and writes a new MCAP.  The front end can then replay the recor
 the start (or with ``--start-offset``): a :class:`ResumeGate` assembles the incoming frames with
 its own codec assembler and drops, silently, every sample whose time tag is at or before the
 snapshot's last one — counted as ``resumed_skip`` (samples) and ``resumed_skip_frames`` in the
-pipeline's counters, not as rejects — until the first later sample opens the gate; from then on
+pipeline's counters for this run, and as ``resumed_skip_total`` / ``resumed_skip_frames_total``
+over the run and all its earlier resumes, not as rejects — until the first later sample opens the
+gate; from then on
 frames go straight to the pipeline.  The resumed filter therefore takes exactly the steps the
 uninterrupted run would have taken after the snapshot, and its final estimate is bit-identical
 (tests/test_serve_resume.py).
@@ -156,8 +163,10 @@ SNAPSHOT_SCHEMA: dict[str, Any] = {
     "type": "object",
     "properties": {
         "timestamp": _TIME,
-        "time_utc": {"type": ["string", "null"], "description": "last processed time tag, ISO-8601 UTC"},
-        "reason": {"type": "string", "enum": ["samples", "interval", "close"]},
+        "time_utc": {"type": ["string", "null"],
+                     "description": "time of the filter state it holds, ISO-8601 UTC: the last processed "
+                                    "time tag (the scenario epoch before the first sample)"},
+        "reason": {"type": "string", "enum": ["start", "samples", "interval", "close"]},
         "samples_processed": {"type": "integer", "minimum": 0},
         "frames": {"type": "integer", "minimum": 0},
         "scenario_path": {"type": ["string", "null"]},
@@ -235,12 +244,40 @@ def last_snapshot(mcap_path: str | Path) -> dict[str, Any]:
     p = Path(mcap_path)
     if not p.is_file():
         raise ConfigError(f"--resume {p}: no such MCAP file", key="resume")
+    fresh = "Nothing can be resumed from it: start hil serve without --resume and replay the recording " \
+            "from the start."
+    if p.stat().st_size == 0:
+        raise DataError(f"--resume {p}: the file holds no {SNAPSHOT_TOPIC} message: it is empty (0 bytes), "
+                        f"so the run that wrote it was stopped before its first checkpoint. {fresh}")
     res = read_mcap(p, topics={SNAPSHOT_TOPIC})
     msgs = res.topics.get(SNAPSHOT_TOPIC, [])
     if not msgs:
-        raise DataError(f"--resume {p}: the file holds no {SNAPSHOT_TOPIC} message "
-                        f"({'finished' if res.finished else 'torn'} file; was it written by hil serve?)")
+        command = _mcap_command(p)
+        state = "finished" if res.finished else "torn (its writer was killed)"
+        if command == "hil serve":
+            why = f"a {state} file of hil serve that was stopped before its first checkpoint"
+        elif command is not None:
+            why = f"a {state} file written by {command}, which records no snapshots; only hil serve's " \
+                  "files can be resumed"
+        else:
+            why = f"a {state} MCAP without magnav-hil metadata, not written by hil serve"
+        raise DataError(f"--resume {p}: the file holds no {SNAPSHOT_TOPIC} message: it is {why}. {fresh}")
     return msgs[-1]
+
+
+def _mcap_command(path: Path) -> str | None:
+    """The ``command`` of an MCAP's ``magnav-hil`` metadata record (also of a torn file), or None."""
+    from mcap.records import Metadata
+    from mcap.stream_reader import StreamReader
+
+    try:
+        with open(path, "rb") as fh:
+            for rec in StreamReader(fh, skip_magic=False).records:
+                if isinstance(rec, Metadata) and rec.name == "magnav-hil":
+                    return rec.metadata.get("command")
+    except Exception:  # noqa: BLE001 - the torn end of a killed writer's file, or not an MCAP at all
+        return None
+    return None
 
 
 def enlarge_rx_buffer(bus: Any, n_bytes: int = RX_BUFFER_BYTES) -> int | None:
@@ -299,7 +336,9 @@ class SnapshotRecorder:
 
         snap = pipe.snapshot()
         t = snap.get("last_t_unix_utc_s")
-        t_f = float(t) if isinstance(t, (int, float)) else 0.0
+        if not isinstance(t, (int, float)) and snap.get("last_t_ms") is None:
+            t = float(pipe.epoch.unix_utc)  # nothing processed yet: the filter's state is the epoch's
+        t_f = float(t) if isinstance(t, (int, float)) and math.isfinite(t) else 0.0
         msg = {"timestamp": timestamp(t_f), "time_utc": _iso(t if isinstance(t, (int, float)) else None),
                "reason": reason, "samples_processed": int(pipe.counters.get("samples_processed", 0)),
                "frames": int(pipe.counters.get("frames", 0)), **self.extra, "snapshot": snap}
@@ -446,6 +485,7 @@ class Service:
         self.stop_reason = ""
         self.n_rx = 0
         self._since_checkpoint = 0
+        self._first_state_checkpointed = False
         self._t_last_frame = 0.0
         self._stopping = False
         self._warm_s = 0.0
@@ -539,10 +579,18 @@ class Service:
         if o.resume_snapshot is not None:
             snap = o.resume_snapshot["snapshot"]
             self.pipe.restore(snap)
-            self._skip_base = (int(self.pipe.counters.get("resumed_skip", 0)),
-                               int(self.pipe.counters.get("resumed_skip_frames", 0)))
+            c = self.pipe.counters
+            # resumed_skip[_frames]: this run's; *_total: over the run and all its resumes (a snapshot
+            # without the totals holds the cumulative figure under the per-run names)
+            self._skip_base = (int(c.pop("resumed_skip_total", c.get("resumed_skip", 0))),
+                               int(c.pop("resumed_skip_frames_total", c.get("resumed_skip_frames", 0))))
+            c.pop("resumed_skip", None)
+            c.pop("resumed_skip_frames", None)
             if snap.get("last_t_ms") is not None:
                 self.gate = ResumeGate(int(snap["last_t_ms"]))
+                c["resumed_skip"] = c["resumed_skip_frames"] = 0
+            if self.gate is not None or any(self._skip_base):
+                c["resumed_skip_total"], c["resumed_skip_frames_total"] = self._skip_base
             self.say(f"resuming {o.resume} from its snapshot at {o.resume_snapshot.get('time_utc')} "
                      f"({int(self.pipe.counters.get('samples_processed', 0))} samples processed)")
 
@@ -588,8 +636,9 @@ class Service:
         else:
             out = pipe.on_frame(fr.t_rx, fr.arbitration_id, fr.data, fr.dlc, t_mono_ns=fr.t_mono_ns)
         if out and self.recorder is not None and self._since_checkpoint > 0:
-            if self._since_checkpoint >= self.opts.snapshot_every or \
+            if not self._first_state_checkpointed or self._since_checkpoint >= self.opts.snapshot_every or \
                     time.monotonic() - self.recorder.t_last >= FLUSH_INTERVAL_S:
+                self._first_state_checkpointed = True
                 self._checkpoint("samples")
 
     def _checkpoint(self, reason: str) -> None:
@@ -613,8 +662,10 @@ class Service:
                 continue
             for f in gate.push(fr):
                 self._feed(f)
-            c["resumed_skip"] = self._skip_base[0] + gate.n_skipped_samples
-            c["resumed_skip_frames"] = self._skip_base[1] + gate.n_skipped_frames
+            c["resumed_skip"] = gate.n_skipped_samples
+            c["resumed_skip_frames"] = gate.n_skipped_frames
+            c["resumed_skip_total"] = self._skip_base[0] + gate.n_skipped_samples
+            c["resumed_skip_frames_total"] = self._skip_base[1] + gate.n_skipped_frames
             if gate.open:
                 self.say(f"resume gate open: {gate.n_skipped_samples} samples already processed were "
                          "skipped")
@@ -691,6 +742,7 @@ class Service:
             self._setup()
             try:
                 self._open_transport()
+                self._checkpoint("start")  # from here on a kill leaves a file --resume can continue
             except BaseException:
                 if self.source is not None:
                     self.source.close()
@@ -858,9 +910,13 @@ def _summary_lines(res: ServeResult) -> list[str]:
     out = [f"hil serve: {res.scenario} (spacecraft {res.spacecraft}), stopped: {res.stop_reason}",
            line("frames received", res.frames_received),
            line("samples processed", c.get("samples_processed", 0))]
-    if c.get("resumed_skip"):
-        out.append(line("skipped (resumed)", f"{c['resumed_skip']} samples, "
-                        f"{c.get('resumed_skip_frames', 0)} frames already processed"))
+    if "resumed_skip" in c:
+        text = f"{c['resumed_skip']} samples, {c.get('resumed_skip_frames', 0)} frames already processed"
+        total = c.get("resumed_skip_total", c["resumed_skip"])
+        if total != c["resumed_skip"]:
+            text += f" (cumulative over all resumes: {total} samples, " \
+                    f"{c.get('resumed_skip_frames_total', 0)} frames)"
+        out.append(line("skipped (resumed)", text))
     rej = res.rejects
     out.append(line("input rejects", sum(rej.values()))
                + (f"  ({', '.join(f'{k} {v}' for k, v in sorted(rej.items()))})" if rej else ""))

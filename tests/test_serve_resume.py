@@ -75,6 +75,49 @@ def _snapshots(mcap: Path) -> list[dict[str, Any]]:
     return read_mcap(mcap, topics={"/estimate/snapshot"}).topics.get("/estimate/snapshot", [])
 
 
+def _snapshot_after(mcap: Path, n: int) -> bool:
+    """A snapshot taken after at least ``n`` samples is in the readable part of the file."""
+    return any(s["samples_processed"] >= n for s in _snapshots(mcap))
+
+
+def _in_write_order(mcap: Path) -> list[tuple[str, dict[str, Any], int]]:
+    """(topic, decoded message, log time) of every message, in the order they were written."""
+    import json
+
+    from mcap.reader import NonSeekingReader
+
+    out = []
+    with open(mcap, "rb") as fh:
+        for _schema, channel, message in NonSeekingReader(fh).iter_messages(log_time_order=False):
+            out.append((channel.topic, json.loads(message.data), int(message.log_time)))
+    return out
+
+
+def _health_matches_states(mcap: Path, carried: int) -> int:
+    """Every /health record's samples_processed = the samples carried over from the snapshot resumed
+    from + the states recorded before it in this file; returns the number of /health records."""
+    n_states = n_health = 0
+    for topic, msg, _t in _in_write_order(mcap):
+        if topic == "/estimate/state":
+            n_states += 1
+        elif topic == "/health":
+            n_health += 1
+            assert msg["counters"]["samples_processed"] == carried + n_states, (msg["event"], n_states)
+    return n_health
+
+
+def _head(frames: Path, n_samples: int, out: Path) -> Path:
+    """The first ``n_samples`` samples (5 frames each) of a frames.log."""
+    lines = frames.read_text().splitlines(keepends=True)
+    out.write_text("".join(lines[:5 * n_samples]))
+    return out
+
+
+def _resume_cmd(bus: Bus, d: Path, name: str, resume: Path, mcap: Path) -> list[str]:
+    return [PY, "-m", "hil.cli", "serve", "--can-config", str(bus.ini(d / f"{name}.ini")), "--resume",
+            str(resume), "--mcap", str(mcap), "--no-zenoh", "--idle-exit", "1.5"]
+
+
 @pytest.fixture(scope="module")
 def reference(rec: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     """An uninterrupted run; a `hil watch` connects 1 s into the replay and leaves 1.5 s later."""
@@ -119,7 +162,7 @@ def test_sigterm_mid_run_leaves_a_finished_mcap_and_rrd(rec: Path, tmp_path: Pat
     serve = start_serve(procs, "serve", serve_cmd(rec, bus, tmp_path, mcap, "--snapshot-every",
                                                   str(SNAP_EVERY), zenoh=f"tcp/127.0.0.1:{free_port()}"))
     player = procs.start("play", play_cmd(rec / "frames.log", bus, SLOW), env=bus.player_env())
-    wait_for(lambda: len(_snapshots(mcap)) >= 2, 30.0, "two snapshots", poll_s=0.1)
+    wait_for(lambda: _snapshot_after(mcap, 2 * SNAP_EVERY), 30.0, "two snapshot intervals", poll_s=0.1)
     serve.send_signal(signal.SIGTERM)
     assert player.poll() is None  # mid-run: the front end is still sending
     assert wait_exit(serve, 30.0) == 0, procs.text("serve")
@@ -149,7 +192,7 @@ def test_sigkill_then_resume_reaches_the_same_final_estimate(rec: Path, tmp_path
     serve = start_serve(procs, "serve", serve_cmd(rec, bus, tmp_path, mcap, "--snapshot-every",
                                                   str(SNAP_EVERY), zenoh=f"tcp/127.0.0.1:{free_port()}"))
     player = procs.start("play", play_cmd(rec / "frames.log", bus, SLOW), env=bus.player_env())
-    wait_for(lambda: len(_snapshots(mcap)) >= 3, 30.0, "three snapshots", poll_s=0.1)
+    wait_for(lambda: _snapshot_after(mcap, 3 * SNAP_EVERY), 30.0, "three snapshot intervals", poll_s=0.1)
     serve.send_signal(signal.SIGKILL)
     assert wait_exit(serve, 10.0) == -signal.SIGKILL
     assert player.poll() is None  # killed mid-run
@@ -183,6 +226,7 @@ def test_sigkill_then_resume_reaches_the_same_final_estimate(rec: Path, tmp_path
     h = new.topics["/health"][-1]
     c = h["counters"]
     assert c["resumed_skip"] == k and c["resumed_skip_frames"] == 5 * k  # skipped silently ...
+    assert c["resumed_skip_total"] == k and c["resumed_skip_frames_total"] == 5 * k  # the first resume
     assert h["rejects"] == {} and c["rejects_total"] == 0  # ... not as faults
     assert c["samples_processed"] == N_SAMPLES  # carried over: k before the kill + the rest now
     assert c["frames"] == N_FRAMES  # frames fed to the pipeline: k·5 before, the rest after the gate
@@ -191,6 +235,100 @@ def test_sigkill_then_resume_reaches_the_same_final_estimate(rec: Path, tmp_path
     assert new.topics["/estimate/state"][-1] == ref[-1]
     assert len(new.topics["/estimate/error"]) == N_SAMPLES - k  # the truth came from the snapshot
     assert "resume gate open" in procs.text("resume")
+
+
+#: Samples of the three runs of the resume chain: A processes the first 100 and finishes; B resumes A
+#: with a replay of the first 60 (all already processed: it only skips); C resumes B with the first 200.
+CHAIN_A, CHAIN_B, CHAIN_C = 100, 60, 200
+
+
+@pytest.fixture(scope="module")
+def chain(rec: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
+    d = tmp_path_factory.mktemp("chain")
+    pr = Procs(d)
+    try:
+        frames = rec / "frames.log"
+        a, b, c = d / "a.mcap", d / "b.mcap", d / "c.mcap"
+        bus = Bus.private()
+        cmd = serve_cmd(rec, bus, d, a, "--snapshot-every", "1000", "--idle-exit", "1.5", truth=False)
+        serve = start_serve(pr, "a", cmd)
+        play(_head(frames, CHAIN_A, d / "a.log"), bus, FAST)
+        assert wait_exit(serve) == 0, pr.text("a")
+        for name, resume, out, n in (("b", a, b, CHAIN_B), ("c", b, c, CHAIN_C)):
+            bus = Bus.private()
+            serve = start_serve(pr, name, _resume_cmd(bus, d, name, resume, out))
+            play(_head(frames, n, d / f"{name}.log"), bus, FAST)
+            assert wait_exit(serve) == 0, pr.text(name)
+        yield {"a": read_mcap(a), "b": read_mcap(b), "c": read_mcap(c), "paths": (a, b, c),
+               "c_out": pr.text("c", "out"), "b_err": pr.text("b"), "c_err": pr.text("c")}
+    finally:
+        pr.close()
+
+
+def test_first_checkpoints_come_at_the_start_and_after_the_first_sample(chain: dict[str, Any]) -> None:
+    snaps = chain["a"].topics["/estimate/snapshot"]
+    assert snaps[0]["reason"] == "start" and snaps[0]["samples_processed"] == 0
+    assert snaps[0]["time_utc"] == "2000-01-01T12:00:00.000Z"  # nothing processed: the epoch's state
+    assert snaps[1]["reason"] == "samples" and snaps[1]["samples_processed"] == 1
+    assert snaps[1]["time_utc"] == chain["a"].topics["/estimate/state"][0]["time_utc"]
+    assert snaps[-1]["reason"] == "close" and snaps[-1]["samples_processed"] == CHAIN_A
+
+
+def test_a_snapshot_taken_while_skipping_carries_its_real_time(chain: dict[str, Any]) -> None:
+    a_last = chain["a"].topics["/estimate/snapshot"][-1]
+    a_log_t = chain["a"].log_times["/estimate/snapshot"][-1]
+    b = chain["b"]
+    assert "/estimate/state" not in b.topics  # B only skipped
+    assert b.topics["/health"][-1]["counters"]["resumed_skip"] == CHAIN_B
+    for snap, log_t in zip(b.topics["/estimate/snapshot"], b.log_times["/estimate/snapshot"], strict=True):
+        assert snap["time_utc"] == a_last["time_utc"] is not None
+        assert log_t == a_log_t > 0
+        assert snap["snapshot"]["last_t_unix_utc_s"] == a_last["snapshot"]["last_t_unix_utc_s"]
+        assert snap["samples_processed"] == CHAIN_A
+    assert len(b.topics["/estimate/snapshot"]) >= 2  # its start and its close, both while skipping
+    assert f"from its snapshot at {a_last['time_utc']}" in chain["c_err"]  # what the next resume says
+
+
+def test_skip_counts_are_per_run_with_the_cumulative_figure_named(chain: dict[str, Any],
+                                                                  offline: list[dict[str, Any]]) -> None:
+    c = chain["c"]
+    h = c.topics["/health"][-1]["counters"]
+    assert h["resumed_skip"] == CHAIN_A and h["resumed_skip_frames"] == 5 * CHAIN_A  # this run's skips
+    assert h["resumed_skip_total"] == CHAIN_A + CHAIN_B  # and over every resume of the run
+    assert h["resumed_skip_frames_total"] == 5 * (CHAIN_A + CHAIN_B)
+    assert h["samples_processed"] == CHAIN_C and h["rejects_total"] == 0
+    out = chain["c_out"]
+    n, m = CHAIN_A + CHAIN_B, 5 * (CHAIN_A + CHAIN_B)
+    assert (f"skipped (resumed)      {CHAIN_A} samples, {5 * CHAIN_A} frames already processed "
+            f"(cumulative over all resumes: {n} samples, {m} frames)") in out
+    # the chain lost and repeated nothing: A + C = the offline run's first 200 states, bit for bit
+    states_equal(chain["a"].topics["/estimate/state"] + c.topics["/estimate/state"], offline[:CHAIN_C])
+
+
+def test_health_counts_match_the_recorded_states(chain: dict[str, Any]) -> None:
+    a, b, c = chain["paths"]
+    assert _health_matches_states(a, 0) >= 1
+    assert _health_matches_states(b, CHAIN_A) >= 1
+    assert _health_matches_states(c, CHAIN_A) >= 1
+
+
+def test_a_kill_before_the_first_sample_leaves_a_resumable_file(rec: Path, tmp_path: Path, procs: Procs,
+                                                                 offline: list[dict[str, Any]]) -> None:
+    bus = Bus.private()
+    mcap = tmp_path / "run.mcap"
+    serve = start_serve(procs, "serve", serve_cmd(rec, bus, tmp_path, mcap))
+    serve.send_signal(signal.SIGKILL)  # ready, but not a single frame yet
+    assert wait_exit(serve, 10.0) == -signal.SIGKILL
+    snaps = _snapshots(mcap)
+    assert [s["reason"] for s in snaps] == ["start"] and snaps[0]["samples_processed"] == 0
+    bus2 = Bus.private()
+    serve2 = start_serve(procs, "resume", _resume_cmd(bus2, tmp_path, "can2", mcap, tmp_path / "new.mcap"))
+    play(rec / "frames.log", bus2, FAST)
+    assert wait_exit(serve2) == 0, procs.text("resume")
+    new = read_mcap(tmp_path / "new.mcap")
+    c = new.topics["/health"][-1]["counters"]
+    assert c["samples_processed"] == N_SAMPLES and c.get("resumed_skip", 0) == 0
+    states_equal(new.topics["/estimate/state"], offline)  # the same run as an uninterrupted one
 
 
 # ------------------------------------------------------------------------------ pieces, in-process
@@ -228,12 +366,21 @@ def test_resume_of_a_file_without_snapshots_is_an_error(tmp_path: Path, rec: Pat
     from hil.serve import last_snapshot, resumed_path
 
     estimate(rec, mcap_path=tmp_path / "est.mcap", rrd_path=None)
-    with pytest.raises(DataError, match="no /estimate/snapshot"):
+    with pytest.raises(DataError, match="no /estimate/snapshot") as exc:
         last_snapshot(tmp_path / "est.mcap")
+    assert "written by hil estimate, which records no snapshots" in str(exc.value)
+    assert "start hil serve without --resume" in str(exc.value)
     assert resumed_path(Path("a/run.mcap"), ".mcap") == Path("a/run.resumed.mcap")
-    cp = subprocess.run([PY, "-m", "hil.cli", "serve", "--resume", str(tmp_path / "est.mcap"), "--no-zenoh"],
-                        capture_output=True, text=True, timeout=60, check=False)
-    assert cp.returncode == 1 and "no /estimate/snapshot" in cp.stderr
+    (tmp_path / "empty.mcap").write_bytes(b"")  # what a kill before the first flush used to leave
+    with pytest.raises(DataError, match="no /estimate/snapshot") as exc:
+        last_snapshot(tmp_path / "empty.mcap")
+    assert "empty (0 bytes)" in str(exc.value) and "stopped before its first checkpoint" in str(exc.value)
+    assert "was it written by hil serve" not in str(exc.value)
+    for name, what in (("est.mcap", "written by hil estimate"), ("empty.mcap", "empty (0 bytes)")):
+        cp = subprocess.run([PY, "-m", "hil.cli", "serve", "--resume", str(tmp_path / name), "--no-zenoh"],
+                            capture_output=True, text=True, timeout=60, check=False)
+        assert cp.returncode == 1 and "no /estimate/snapshot" in cp.stderr and what in cp.stderr
+        assert "start hil serve without --resume" in cp.stderr
 
 
 def test_resume_with_another_scenario_is_a_config_error(reference: dict[str, Any], tmp_path: Path, rec: Path,
