@@ -342,3 +342,95 @@ def test_dockerfile_base_and_contents() -> None:
     for path in ("pyproject.toml", "README.md", "hil", "firmware_sim"):
         assert re.search(rf"^COPY .*\b{re.escape(path)}\b", text, re.M), path
         assert (REPO / path).exists(), path
+
+
+# ---------------------------------------------------------------- the TLS variant (compose.tls.yaml)
+
+COMPOSE_TLS = DOCKER / "compose.tls.yaml"
+
+
+def _load_tls_override() -> dict[str, Any]:
+    yaml = pytest.importorskip("yaml", reason="PyYAML is needed to read compose.tls.yaml")
+    with open(COMPOSE_TLS, encoding="utf-8") as fh:
+        return dict(_interpolate(yaml.safe_load(fh)))
+
+
+@pytest.mark.skipif(not (HAS_COMPOSE or shutil.which("docker-compose")),
+                    reason=COMPOSE_WHY + "; and no docker-compose (v1) either")
+@pytest.mark.parametrize("tool", _compose_validators(), ids=lambda t: " ".join(t))
+def test_docker_compose_config_accepts_the_tls_variant(tool: list[str]) -> None:
+    cp = subprocess.run([*tool, "-f", str(COMPOSE), "-f", str(COMPOSE_TLS), "config"],
+                        capture_output=True, text=True, timeout=60, check=False)
+    assert cp.returncode == 0, cp.stderr
+    merged = cp.stdout
+    assert "router-tls.json5" in merged and "hil-client-tls.json5" in merged
+    assert "/etc/hil/zenoh-tls.json5" in merged and "/etc/hil/watch-tls.json5" in merged
+
+
+def test_tls_variant_commands_parse_and_mounts_exist() -> None:
+    tls = _load_tls_override()["services"]
+    assert set(tls) == {"zenoh-router", "estimator"}
+    est = tls["estimator"]
+    serve_argv = [str(a) for a in est["command"]]
+    assert serve_argv[:2] == ["hil", "serve"]
+    plain = [str(a) for a in SERVICES["estimator"]["command"]]
+    assert serve_argv[:-1] == plain[:-1] and serve_argv[-1] == "/etc/hil/zenoh-tls.json5"  # only the config
+    health = _argvs(est["healthcheck"]["test"])
+    for argv in [serve_argv, *health]:
+        test_compose_command_parses_with_the_cli("estimator (tls)", argv)
+    mounts = _mount_targets(est)
+    assert mounts[_flag(serve_argv, "--zenoh-config")] == "./zenoh/hil-client-tls.json5"
+    assert mounts[_flag(health[0], "--zenoh-config")] == "./zenoh/hil-watch-tls.json5"
+    router = tls["zenoh-router"]
+    assert _mount_targets(router)[_flag([str(a) for a in router["command"]], "--config")] == \
+        "./zenoh/router-tls.json5"
+    for svc in tls.values():
+        for src in _mount_targets(svc).values():
+            assert _host_path(src).exists(), f"{src} (relative to docker/) is missing"
+
+
+def _json5_tls_paths(cfg: Any) -> list[str]:
+    tls = json.loads(cfg.get_json("transport/link/tls"))
+    return [v for k, v in tls.items() if isinstance(v, str) and k.endswith(("certificate", "private_key"))]
+
+
+def test_tls_configs_use_tls_only_and_the_mounted_certificates() -> None:
+    zenoh = pytest.importorskip("zenoh")
+    tls = _load_tls_override()["services"]
+    router = zenoh.Config.from_file(str(DOCKER / "zenoh" / "router-tls.json5"))
+    assert json.loads(router.get_json("listen/endpoints")) == ["tls/0.0.0.0:7447"]
+    assert json.loads(router.get_json("transport/link/tls/enable_mtls")) is True
+    acl = json.loads(router.get_json("access_control"))
+    assert acl["enabled"] is True and acl["default_permission"] == "deny"
+    names = {n for s in acl["subjects"] for n in s.get("cert_common_names", [])}
+    assert names == {"hil-serve", "hil-watch"}
+    router_certs = [t for t, _ in _mount_targets(tls["zenoh-router"]).items() if t.endswith("certs")]
+    assert all(p.startswith(router_certs[0] + "/") for p in _json5_tls_paths(router))
+    est_certs = next(t for t in _mount_targets(tls["estimator"]) if t.endswith("certs"))
+    for name, cn in (("hil-client-tls.json5", "hil-serve"), ("hil-watch-tls.json5", "hil-watch")):
+        cfg = zenoh.Config.from_file(str(DOCKER / "zenoh" / name))
+        assert json.loads(cfg.get_json("connect/endpoints")) == ["tls/zenoh-router:7447"]
+        assert json.loads(cfg.get_json("transport/link/tls/enable_mtls")) is True
+        paths = _json5_tls_paths(cfg)
+        assert all(p.startswith(est_certs + "/") for p in paths)
+        assert f"{est_certs}/{cn}.pem" in paths  # the certificate whose name the router's ACL knows
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="make-certs.sh needs openssl")
+def test_make_certs_writes_what_the_tls_configs_use(tmp_path: Path) -> None:
+    x509 = pytest.importorskip("cryptography.x509")
+    from cryptography.x509.oid import NameOID
+
+    cp = subprocess.run(["bash", str(DOCKER / "zenoh" / "make-certs.sh"), str(tmp_path)], capture_output=True,
+                        text=True, timeout=120, check=False)
+    assert cp.returncode == 0, cp.stderr
+    ca = x509.load_pem_x509_certificate((tmp_path / "ca.pem").read_bytes())
+    for stem, cn in (("server", "zenoh-router"), ("hil-serve", "hil-serve"), ("hil-watch", "hil-watch")):
+        cert = x509.load_pem_x509_certificate((tmp_path / f"{stem}.pem").read_bytes())
+        assert cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value == cn
+        assert cert.issuer == ca.subject
+        cert.verify_directly_issued_by(ca)
+        assert (tmp_path / f"{stem}.key").stat().st_mode & 0o077 == 0  # private keys: owner only
+    server = x509.load_pem_x509_certificate((tmp_path / "server.pem").read_bytes())
+    san = server.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert "zenoh-router" in san.get_values_for_type(x509.DNSName)  # the host the clients connect to

@@ -47,7 +47,8 @@ logged once per kind.
 endpoints (flags) → the zenoh config file (JSON5 or YAML: endpoints, TLS under
 ``transport/link/tls``, ``access_control``, ``transport/auth/usrpwd``...) → the embedded default
 peer mode, multicast scouting off, listening on ``tcp/127.0.0.1:7447`` (SPEC §5).  A default is
-applied only where the file leaves the key unset.
+applied only where the file leaves the key unset, and a file that asks for TLS never gets the
+plain-TCP listen default (docs/zenoh-security.md: TLS, mutual TLS, access control).
 
 Example (two sessions in one process)::
 
@@ -85,7 +86,7 @@ __all__ = [
     "DEFAULT_ENDPOINT", "DEFAULT_LISTEN", "DEFAULT_CONNECT_WATCH", "KINDS", "PAYLOAD_SCHEMA", "ENCODING",
     "ZenohSink", "ZenohWatcher", "zenoh_config", "open_session", "key_for", "latest_key", "alive_key",
     "check_spacecraft", "spacecraft_of_key", "encode_record", "decode_payload", "to_jsonable",
-    "record_to_dict", "payload_schema",
+    "record_to_dict", "payload_schema", "asks_for_tls",
     "add_zenoh_arguments", "config_from_args",
 ]
 
@@ -320,7 +321,10 @@ def zenoh_config(listen: str | Sequence[str] | None = None, connect: str | Seque
 
     A default is applied only where the file leaves a key unset (zenoh reports unset ``mode``
     and ``scouting/multicast/enabled`` as ``null`` and unset listen endpoints as its per-mode
-    default map), so a file that only adds TLS or access control keeps the loopback peer set-up.
+    default map), so a file that only adds access control keeps the loopback peer set-up.  A file
+    that asks for TLS (:func:`asks_for_tls`: a ``tls/`` or ``quic/`` endpoint, or certificates
+    under ``transport/link/tls``) never gets the plain-TCP default listen endpoint: without its own
+    ``listen`` it listens nowhere.
     """
     if role not in ("serve", "watch"):
         raise ValueError(f"role must be 'serve' or 'watch', got {role!r}")
@@ -337,12 +341,47 @@ def zenoh_config(listen: str | Sequence[str] | None = None, connect: str | Seque
     if listen is not None:
         _set(cfg, "listen/endpoints", _endpoints(listen, "listen"), "listen endpoints")
     elif unset("listen/endpoints"):
-        _set(cfg, "listen/endpoints", list(DEFAULT_LISTEN) if role == "serve" else [], "listen endpoints")
+        plain = role == "serve" and not asks_for_tls(cfg)
+        _set(cfg, "listen/endpoints", list(DEFAULT_LISTEN) if plain else [], "listen endpoints")
     if connect is not None:
         _set(cfg, "connect/endpoints", _endpoints(connect, "connect"), "connect endpoints")
     elif role == "watch" and unset("connect/endpoints"):
         _set(cfg, "connect/endpoints", list(DEFAULT_CONNECT_WATCH), "connect endpoints")
     return cfg
+
+
+#: Keys under ``transport/link/tls`` that configure certificates (zenoh's own names; ``*_base64`` too).
+_TLS_FILE_KEYS = ("root_ca_certificate", "listen_certificate", "listen_private_key", "connect_certificate",
+                  "connect_private_key")
+_SECURE_PROTOCOLS = ("tls/", "quic/")
+
+
+def _flat_endpoints(value: Any) -> list[str]:
+    """Endpoints of a ``listen/endpoints`` or ``connect/endpoints`` value: a list, or a per-mode map."""
+    if isinstance(value, str):
+        return [value]
+    if isinstance(value, Mapping):
+        return [e for v in value.values() for e in _flat_endpoints(v)]
+    if isinstance(value, list):
+        return [e for v in value for e in _flat_endpoints(v)]
+    return []
+
+
+def asks_for_tls(cfg: zenoh.Config) -> bool:
+    """Whether a zenoh config uses TLS: a ``tls/`` or ``quic/`` endpoint to listen on or connect to, or
+    a certificate or key under ``transport/link/tls``."""
+    for key in ("listen/endpoints", "connect/endpoints"):
+        try:
+            eps = _flat_endpoints(json.loads(cfg.get_json(key)))
+        except (zenoh.ZError, ValueError):
+            continue
+        if any(e.startswith(_SECURE_PROTOCOLS) for e in eps):
+            return True
+    try:
+        tls = json.loads(cfg.get_json("transport/link/tls"))
+    except (zenoh.ZError, ValueError):
+        return False
+    return isinstance(tls, dict) and any(tls.get(k) or tls.get(k + "_base64") for k in _TLS_FILE_KEYS)
 
 
 def _endpoints_of(cfg: zenoh.Config, key: str) -> str:
