@@ -3,7 +3,7 @@
     hil serve [--interface I] [--channel C] [--can-config F] [--can-filter ID:MASK] [--bitrate B]
               [--scenario F] [--truth F] [--spacecraft S] [--mcap F] [--rrd F] [--rerun-connect URL]
               [--zenoh-listen E] [--zenoh-connect E] [--zenoh-config F] [--no-zenoh]
-              [--resume RUN.mcap] [--snapshot-every N] [--idle-exit S] [--quiet]
+              [--resume RUN.mcap] [--snapshot-every N] [--idle-exit S] [--rx-queue-max N] [--quiet]
 
 Data flow (one process, one asyncio event loop; a thread only for a bus without a descriptor)::
 
@@ -42,9 +42,12 @@ Defaults (decided here, documented in the README):
 Health: the pipeline's ``/health`` record every 500 samples, plus one (event ``interval``) every
 :data:`HEALTH_INTERVAL_S` of wall time while frames arrive, so a zenoh watcher sees fresh counters at
 any cadence.  Its counters include the receive queue (:class:`~hil.io.can_source.CanSource`):
-``rx_backlog`` (frames waiting for the filter when the last frame was taken), ``rx_backlog_max`` and
-``rx_dropped`` (frames the full queue dropped) — a replay that outruns the filter shows up there
-first.
+``rx_backlog`` (frames waiting for the filter when the last frame was taken), ``rx_backlog_max``,
+``rx_backlog_limit`` (its bound, ``--rx-queue-max``) and ``rx_dropped`` (frames the full queue
+dropped) — a replay that outruns the filter shows up there first.  Overload costs frames, never
+memory or the service: beyond the bound new frames are dropped and counted, the samples they
+belonged to become rejects (``incomplete_sample``, ``counter_gap``), and once the sender slows
+down every sample is processed again (tests/test_serve_overload.py).
 
 Stopping: SIGINT or SIGTERM (asyncio signal handlers) → the frames already queued are processed →
 a last snapshot → :meth:`Pipeline.close` (an open sample becomes ``incomplete_sample``, a final
@@ -435,6 +438,7 @@ class ServeOptions:
     snapshot_every: int = DEFAULT_SNAPSHOT_EVERY
     idle_exit_s: float | None = None
     quiet: bool = False
+    rx_queue_max: int | None = None
     recording_id: str | None = None
     resume_snapshot: dict[str, Any] | None = field(default=None, repr=False)
 
@@ -597,7 +601,11 @@ class Service:
     def _open_transport(self) -> None:
         from hil.io.can_source import CanSource
 
-        self.source = CanSource(self.opts.bus)
+        if self.opts.rx_queue_max is None:
+            self.source = CanSource(self.opts.bus)
+        else:
+            self.source = CanSource(self.opts.bus, max_backlog=self.opts.rx_queue_max)
+        self.pipe.counters["rx_backlog_limit"] = self.source.max_backlog
         self.rx_buffer_bytes = enlarge_rx_buffer(self.source.bus)
         self.source.start()
         if self.opts.zenoh is not None:
@@ -850,6 +858,9 @@ def register(subparsers: Any) -> None:
                         f"(default {DEFAULT_SNAPSHOT_EVERY}; also every {FLUSH_INTERVAL_S:g} s)")
     r.add_argument("--idle-exit", type=float, default=None, metavar="S",
                    help="stop after S seconds without a frame, once frames have arrived")
+    r.add_argument("--rx-queue-max", type=int, default=None, metavar="N",
+                   help="frames the receive queue holds at most; beyond, new frames are dropped and "
+                        "counted in /health rx_dropped (default 500000)")
     r.add_argument("--quiet", action="store_true", help="no status lines and no summary")
     p.set_defaults(func=run)
 
@@ -860,6 +871,8 @@ def options_from_args(args: argparse.Namespace) -> ServeOptions:
 
     if args.snapshot_every < 1:
         raise ConfigError(f"--snapshot-every must be >= 1, got {args.snapshot_every}", key="snapshot_every")
+    if args.rx_queue_max is not None and args.rx_queue_max < 1:
+        raise ConfigError(f"--rx-queue-max must be >= 1 frame, got {args.rx_queue_max}", key="rx_queue_max")
     if args.idle_exit is not None and not args.idle_exit > 0:
         raise ConfigError(f"--idle-exit must be > 0 s, got {args.idle_exit}", key="idle_exit")
     snap_msg = None
@@ -898,6 +911,7 @@ def options_from_args(args: argparse.Namespace) -> ServeOptions:
                         rrd_path=rrd, truth_path=truth_path, spacecraft=spacecraft, zenoh=zcfg,
                         rerun_connect=args.rerun_connect, resume=args.resume,
                         snapshot_every=args.snapshot_every, idle_exit_s=args.idle_exit, quiet=args.quiet,
+                        rx_queue_max=args.rx_queue_max,
                         recording_id=recording_id, resume_snapshot=snap_msg)
 
 
@@ -924,7 +938,8 @@ def _summary_lines(res: ServeResult) -> list[str]:
     out.append(line("gate rejections", sum(gate.values()) if gate else 0))
     rx = res.receive
     if rx:
-        out.append(line("receive queue", f"backlog max {rx.get('backlog_max', 0)} frames, longest wait "
+        out.append(line("receive queue", f"backlog max {rx.get('backlog_max', 0)} of "
+                                         f"{rx.get('backlog_limit', 0)} frames, longest wait "
                                          f"{rx.get('wait_max_s', 0.0):.2f} s, "
                                          f"dropped {rx.get('n_dropped', 0)}"))
     lat = res.latency_ms

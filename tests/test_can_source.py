@@ -195,6 +195,40 @@ def test_borrowed_bus_is_left_open_and_queued_frames_are_delivered_before_the_en
         bus.shutdown()
 
 
+def test_a_full_queue_drops_new_frames_and_counts_them() -> None:
+    ch = unique_channel()
+    tx = can.Bus(interface="virtual", channel=ch)
+
+    async def main() -> tuple[list[RxFrame], dict[str, object], int]:
+        src = CanSource(can_bus_config("virtual", ch), max_backlog=10)
+        src.start()
+        for i in range(50):  # nobody takes frames yet: the queue fills, the rest is dropped
+            tx.send(can.Message(arbitration_id=0x100 + i, data=bytes(8), is_extended_id=False))
+        wait = time.monotonic() + 10.0
+        while src.n_dropped < 40 and time.monotonic() < wait:
+            await asyncio.sleep(0.05)
+        first = await collect(src, 10, 5.0)
+        tx.send(can.Message(arbitration_id=0x7F0, data=bytes(8), is_extended_id=False))  # room again
+        later = await collect(src, 1, 5.0)
+        backlog_after = src.backlog
+        src.close()
+        return first + later, src.stats(), backlog_after
+
+    try:
+        got, stats, backlog_after = asyncio.run(main())
+    finally:
+        tx.shutdown()
+    assert [f.arbitration_id for f in got] == [0x100 + i for i in range(10)] + [0x7F0]  # the oldest kept
+    assert stats["n_dropped"] == 40 and stats["backlog_max"] == 10 and stats["backlog_limit"] == 10
+    assert backlog_after == 0
+    bus = can.Bus(interface="virtual", channel=unique_channel())
+    try:
+        with pytest.raises(ValueError, match="max_backlog"):
+            CanSource(bus, max_backlog=0)
+    finally:
+        bus.shutdown()
+
+
 # ------------------------------------------------------------------ udp_multicast, across processes
 
 SENDER = r"""

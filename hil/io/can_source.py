@@ -20,8 +20,10 @@ overflowed.  A receive *thread* does not help on such a buffer: each ``recv`` re
 waits up to the 5 ms switch interval to get it back from the busy filter thread, so it read 256
 frames in 0.4–3.3 s.)  ``virtual`` has no descriptor, so it is read by one daemon thread
 (``recv`` timeout :data:`NOTIFIER_TIMEOUT_S`, which bounds :meth:`CanSource.close`) that hands its
-frames over with ``call_soon_threadsafe``.  Only :data:`RX_BACKLOG_MAX` queued frames make the
-queue drop new ones, counted in :attr:`CanSource.n_dropped`.
+frames over with ``call_soon_threadsafe``.  The queue is bounded (``max_backlog``, default
+:data:`RX_BACKLOG_MAX` frames): a full queue drops new frames, counted in :attr:`CanSource.n_dropped`,
+so a sender far faster than the filter costs frames, never memory, and the service recovers as soon
+as the queue has room again.
 
 Every frame is yielded, error frames and remote frames included, flagged (``is_error_frame``,
 ``is_remote_frame``), so the pipeline can count them (``SampleAssembler.push_message`` turns them
@@ -348,14 +350,15 @@ _ACTIVE_LOCK = threading.Lock()
 class _Reader:
     """The receive queue, filled on the event loop (by :func:`_drain` or :class:`_RxThread`'s batches):
     each item is ``(perf_counter_ns at arrival, can.Message)``, a bus error (raised from the iterator) or
-    the end marker.  Frames beyond :data:`RX_BACKLOG_MAX` queued are dropped and counted."""
+    the end marker.  Frames beyond ``max_backlog`` queued are dropped and counted."""
 
-    def __init__(self) -> None:
+    def __init__(self, max_backlog: int = RX_BACKLOG_MAX) -> None:
         self.buffer: asyncio.Queue[Any] = asyncio.Queue()
+        self.max_backlog = int(max_backlog)
         self.n_dropped = 0
 
     def put_batch(self, items: list[tuple[int, can.Message]]) -> None:
-        room = RX_BACKLOG_MAX - self.buffer.qsize()
+        room = self.max_backlog - self.buffer.qsize()
         for item in items[:max(room, 0)]:
             self.buffer.put_nowait(item)
         self.n_dropped += max(len(items) - max(room, 0), 0)
@@ -433,6 +436,9 @@ class CanSource:
     bus : can.BusABC | CanBusConfig
         An open bus (kept open by :meth:`close` unless ``own_bus=True``), or a config to open
         one (then shut down by :meth:`close`).
+    max_backlog : int
+        Frames the receive queue holds at most (default :data:`RX_BACKLOG_MAX`); beyond it new
+        frames are dropped and counted (:attr:`n_dropped`).
 
     Use inside a running event loop::
 
@@ -449,7 +455,11 @@ class CanSource:
     moment the consumer took it, so the pipeline's latency is its own work, as with a loop-driven read).
     """
 
-    def __init__(self, bus: can.BusABC | CanBusConfig, *, own_bus: bool | None = None) -> None:
+    def __init__(self, bus: can.BusABC | CanBusConfig, *, own_bus: bool | None = None,
+                 max_backlog: int = RX_BACKLOG_MAX) -> None:
+        if int(max_backlog) < 1:
+            raise ValueError(f"max_backlog must be >= 1 frame, got {max_backlog}")
+        self.max_backlog = int(max_backlog)
         if isinstance(bus, CanBusConfig):
             self.config: CanBusConfig | None = bus
             self.bus = bus.open()
@@ -486,7 +496,7 @@ class CanSource:
                 raise TransportError(f"cannot read bus {self.channel_info}: another CanSource reads it")
             _ACTIVE.add(self.bus)
         self._loop = asyncio.get_running_loop()
-        self._reader = _Reader()
+        self._reader = _Reader(self.max_backlog)
         fd = -1
         try:
             fd = int(self.bus.fileno())
@@ -522,7 +532,7 @@ class CanSource:
 
     @property
     def n_dropped(self) -> int:
-        """Frames dropped because the receive queue held :data:`RX_BACKLOG_MAX` already."""
+        """Frames dropped because the receive queue held ``max_backlog`` frames already."""
         return 0 if self._reader is None else self._reader.n_dropped
 
     async def recv(self, timeout_s: float | None = None) -> RxFrame | None:
@@ -568,7 +578,8 @@ class CanSource:
     def stats(self) -> dict[str, Any]:
         return {"n_frames": self.n_frames, "n_error_frames": self.n_error_frames,
                 "n_remote_frames": self.n_remote_frames, "backlog_max": self.backlog_max,
-                "n_dropped": self.n_dropped, "wait_max_s": self.wait_max_s, "channel": self.channel_info}
+                "backlog_limit": self.max_backlog, "n_dropped": self.n_dropped, "wait_max_s": self.wait_max_s,
+                "channel": self.channel_info}
 
     def close(self) -> None:
         """Stop reading, end the iteration after the frames already queued, shut the bus down
