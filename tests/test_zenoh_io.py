@@ -16,6 +16,7 @@ import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -180,6 +181,43 @@ def test_every_state_reaches_a_watcher_in_another_process_in_order(sink: ZenohSi
           f"max {lat_ms.max():.3f} ms")
     # generous bound: loopback TCP between two processes on a loaded 2-core machine
     assert np.median(lat_ms) < 20.0
+
+
+def test_health_arrives_in_order_with_the_states(sink: ZenohSink, endpoint: str) -> None:
+    """A watcher of states and health sees each health record right after the state it counts: its
+    samples_processed equals the states received before it (the pipeline emits a health record
+    after the state of the same sample; zenoh keeps order only within one priority and one
+    subscriber)."""
+    n_states, every = 3000, 10
+    lock = threading.Lock()
+    got: list[tuple[int, int]] = []  # (samples_processed of a health record, states received before it)
+    n = [0]
+
+    def on_state(_rec: dict[str, Any]) -> None:
+        with lock:
+            n[0] += 1
+
+    def on_health(rec: dict[str, Any]) -> None:
+        with lock:
+            got.append((rec["counters"]["samples_processed"], n[0]))
+
+    with ZenohWatcher(zenoh_config(connect=[endpoint], role="watch"), SC, on_state=on_state,
+                      on_health=on_health) as w:
+        assert w.wait_alive(10)
+        wait = time.monotonic() + 10.0
+        while not (sink.has_subscribers("state") and sink.has_subscribers("health")):
+            assert time.monotonic() < wait, "the watcher's subscription never reached the sink"
+            time.sleep(0.05)
+        for i in range(1, n_states + 1):  # as fast as the pipeline can emit: bursts batch up
+            sink.on_state({"t_unix_utc_s": float(i)})
+            if i % every == 0:
+                sink.on_health({"t_unix_utc_s": float(i), "counters": {"samples_processed": i}})
+        wait = time.monotonic() + 20.0
+        while len(got) < n_states // every and time.monotonic() < wait:
+            time.sleep(0.05)
+    assert n[0] == n_states and len(got) == n_states // every
+    assert [k for k, _ in got] == list(range(every, n_states + 1, every))
+    assert [seen for _, seen in got] == [k for k, _ in got]  # no health record behind a later state
 
 
 def test_queryable_answers_the_latest_of_each_kind(sink: ZenohSink, endpoint: str) -> None:

@@ -4,7 +4,7 @@ Key expressions (``<sc>`` = spacecraft, the scenario's ``name`` unless ``--space
 
     hil/<sc>/state             put per filter step       publisher, congestion control DROP
     hil/<sc>/residual          put per measurement       publisher, DROP
-    hil/<sc>/health            put per health record     publisher, DROP, priority DATA_LOW
+    hil/<sc>/health            put per health record     publisher, DROP
     hil/<sc>/<kind>/latest     queryable (kind = state | residual | health): replies with the latest
                                payload published on ``hil/<sc>/<kind>``; a query on
                                ``hil/<sc>/*/latest`` gets all three
@@ -25,6 +25,12 @@ the JSON Schema: the MCAP topic's schema with ``pub`` added)::
 rules for mappings (:func:`to_jsonable`): numpy arrays → nested lists, numpy scalars → numbers, NaN/±inf →
 ``null`` (JSON has no NaN), ``datetime`` → ISO-8601 with ``Z``, enums → their value, dataclasses
 and mappings → objects, bytes → lower-case hex string, anything else → ``str()``.
+
+**One priority for every kind.**  Zenoh keeps the order of puts only within a priority: a health
+record on a lower priority than the states reached a subscriber after later states (measured: with
+DATA_LOW, 277 of 300 health records arrived behind states recorded after them), so its
+``samples_processed`` looked behind the states already seen.  All kinds use priority DATA, so a
+subscriber sees every record in the order the pipeline emitted it (tests/test_zenoh_io.py).
 
 **Why DROP everywhere.** A zenoh publisher with congestion control BLOCK waits when a peer's
 transmission queue is full, i.e. a slow or stalled subscriber would stall ``on_state`` and with it
@@ -483,7 +489,7 @@ class ZenohSink:
                 k: self.session.declare_publisher(
                     key_for(self.spacecraft, k), encoding=zenoh.Encoding.APPLICATION_JSON,
                     congestion_control=cc, express=express,
-                    priority=zenoh.Priority.DATA_LOW if k == "health" else zenoh.Priority.DATA)
+                    priority=zenoh.Priority.DATA)
                 for k in KINDS}
             self._queryable = self.session.declare_queryable(f"{KEY_PREFIX}/{self.spacecraft}/*/latest",
                                                              self._on_query)
@@ -613,8 +619,9 @@ class ZenohWatcher:
     spacecraft : str
         A spacecraft name or ``"*"`` for every estimator on the network.
     on_state, on_residual, on_health : callable(dict), optional
-        Called with the decoded payload (record fields plus ``"pub"``); a subscriber is declared
-        only for the kinds given.  Called on zenoh's threads: keep them short, hand over to a
+        Called with the decoded payload (record fields plus ``"pub"``), in the order the records
+        were published: one subscriber, on ``hil/<sc>/<kind>`` for one kind given, on ``hil/<sc>/*``
+        for several.  Called on zenoh's threads: keep them short, hand over to a
         queue.  Each payload also gets ``"rx_unix_s"`` (receive wall-clock time) in its ``pub``.
     on_alive, on_gone : callable(str), optional
         Called with the spacecraft name when its liveliness token appears / disappears
@@ -632,11 +639,22 @@ class ZenohWatcher:
         self._cond = threading.Condition()
         self._on_alive, self._on_gone = on_alive, on_gone
         self._subs: list[Any] = []
+        wanted = {kind: self._wrap(cb) for kind, cb in
+                  (("state", on_state), ("residual", on_residual), ("health", on_health)) if cb is not None}
         try:
-            for kind, cb in (("state", on_state), ("residual", on_residual), ("health", on_health)):
-                if cb is not None:
-                    self._subs.append(self.session.declare_subscriber(key_for(self.spacecraft, kind),
-                                                                      self._wrap(cb)))
+            # One subscriber for all the kinds asked for: zenoh-python runs each subscriber's callbacks
+            # on its own, so records of two subscribers can arrive in another order than published.
+            if len(wanted) == 1:
+                (kind, handler), = wanted.items()
+                self._subs.append(self.session.declare_subscriber(key_for(self.spacecraft, kind), handler))
+            elif wanted:
+                def dispatch(sample: zenoh.Sample) -> None:
+                    handler = wanted.get(str(sample.key_expr).rsplit("/", 1)[-1])
+                    if handler is not None:
+                        handler(sample)
+
+                every_kind = f"{KEY_PREFIX}/{self.spacecraft}/*"
+                self._subs.append(self.session.declare_subscriber(every_kind, dispatch))
             self._subs.append(self.session.liveliness().declare_subscriber(
                 alive_key(self.spacecraft), self._on_liveliness, history=True))
         except zenoh.ZError as exc:
