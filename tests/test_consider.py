@@ -163,6 +163,7 @@ inclination_deg = 98.3
 field_model = "IGRF8"
 initial_position_error_km = [30.0, 30.0, 30.0]
 kappa = 0.0
+acquisition = false
 consider_field_degree = 2
 consider_field_sigma_nT = 3.0
 """

@@ -1,8 +1,7 @@
 """Where the process noise of the Table 2–4 scenario files comes from.
 
-Case E models gravity with JGM3 to degree and order 4; the truth flies EGM96 70×70 (SPEC §2).  The files set
-the acceleration noise per axis of the RSW frame (``process_noise_acc_rsw_m_s2`` = [σ_R, σ_S, σ_W]) from the
-acceleration the filter leaves out, EGM96 70×70 − JGM3 4×4:
+Case E models gravity with JGM3 to degree and order 4; the truth flies EGM96 70×70.  The acceleration noise
+per axis of the RSW frame (``process_noise_acc_rsw_m_s2`` = [σ_R, σ_S, σ_W]) is what the filter leaves out:
 
 * σ_W = its per-axis RMS over a sphere at the row's altitude (σ_rms);
 * σ_S = the RMS of its along-track component *averaged over each revolution* of the row's orbit.  For a
@@ -14,8 +13,9 @@ acceleration the filter leaves out, EGM96 70×70 − JGM3 4×4:
   eccentricity integrates the coherent once-per-revolution part of the perturbation, which a white sequence
   of the RMS size under-represents.  2× restored ≥ 96 %; 4× cost 4 % of the average.
 
-This test recomputes the numbers from the vendored coefficients and holds every file to them, so the choice
-stays traceable (the paper's own isotropic 1e-5 is what ``hil paper`` runs beside them).
+The files leave these keys out: :mod:`hil.estimation.tuning` derives them from the filter's own JGM3 (the
+terms its truncation drops).  This test recomputes them from the truth's EGM96 independently and holds the
+derived values to them (the paper's own isotropic 1e-5 is what ``hil paper`` runs beside them).
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ import pytest
 from hil.physics.constants import OMEGA_EARTH_RAD_S, WGS84_A_M
 from hil.physics.gravity import acceleration_itrf_m_s2, load_gravity_field
 from hil.physics.orbits import rsw_matrix
+from hil.estimation.tuning import resolve_filter_spec
 from hil.scenario import load_scenario
 
 SCEN = Path(__file__).resolve().parents[1] / "scenarios" / "paper"
@@ -75,16 +76,22 @@ ROWS = ([f"table2-{a}km" for a in (400, 600, 800, 1000, 1500)] + [f"table3-i{i}"
 
 
 @pytest.mark.parametrize("rid", ROWS)
-def test_process_noise_is_the_rms_of_the_unmodelled_gravity(rid: str) -> None:
+def test_derived_process_noise_is_the_rms_of_the_gravity_the_truth_has_and_the_filter_lacks(rid: str) -> None:
+    """The files leave the process noise out; the filter derives it from its own JGM3 (the terms its 4×4
+    truncation drops).  Against the truth's EGM96 70×70 − JGM3 4×4, computed here independently (sampled
+    on the sphere, and along the row's own orbit), the derived values must agree."""
     sc = load_scenario(SCEN / f"{rid}.toml")
-    rsw = sc.filter.process_noise_acc_rsw_m_s2
-    assert rsw is not None, rid
+    assert sc.filter.process_noise_acc_rsw_m_s2 is None and sc.filter.process_noise_acc_m_s2 is None, rid
+    rsw = resolve_filter_spec(sc).process_noise_acc_rsw_m_s2
+    assert sc.sample_interval_s == 30.0  # the reference interval: no cadence scaling in these rows
     want = unmodelled_gravity_rms_m_s2(sc.orbit.perigee_altitude_km)
-    # the files carry two significant digits; 3 % covers the rounding and the 1 % sampling error
-    assert rsw[2] == pytest.approx(want, rel=0.03), (rid, want)
-    assert rsw[0] == pytest.approx(2.0 * want, rel=0.03), (rid, want)
+    # JGM3 and EGM96 differ in their high-degree terms by a few %, the sampling error is ≈ 1 %
+    assert rsw[2] == pytest.approx(want, rel=0.05), (rid, want)
+    assert rsw[0] == pytest.approx(2.0 * want, rel=0.05), (rid, want)
     along = revolution_mean_along_track_rms_m_s2(sc.orbit.perigee_altitude_km, sc.orbit.inclination_deg)
-    assert rsw[1] == pytest.approx(along, rel=0.05), (rid, along)  # deterministic: 5 % = 2-digit rounding
+    # 15 revolutions (derived: 1 day) against 45 (here: 3 days): the RMS of N revolution means carries
+    # ≈ 1/√(2N) ≈ 18 % sampling error; JGM3 against EGM96 a few % more
+    assert rsw[1] == pytest.approx(along, rel=0.25), (rid, along)
     assert rsw[1] < rsw[2] / 10.0
 
 
