@@ -55,6 +55,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from hil.errors import ConfigError
+from hil.estimation.compiled import IMPLEMENTATIONS, CompiledEKF, CompiledUKF
 from hil.estimation.ekf import ExtendedKalmanFilter
 from hil.estimation.field_measurement import (
     FieldMeasurementModel,
@@ -163,11 +164,14 @@ class FilterBundle:
         return np.asarray(t.unix_utc, dtype=np.float64)
 
 
-def build_filter(scenario: Scenario, *, field_nmax: int | None = None) -> FilterBundle:
+def build_filter(scenario: Scenario, *, field_nmax: int | None = None,
+                 implementation: str = "compiled") -> FilterBundle:
     """Construct the scenario's filter (module docstring for every choice).
 
     ``field_nmax``: degree of the filter's IGRF synthesis (default: the file's degree, 13; epochs whose
-    model stops at degree 10 hold zeros above it).
+    model stops at degree 10 hold zeros above it).  ``implementation``: ``"compiled"`` (default: the
+    step in numba kernels, :mod:`hil.estimation.compiled`) or ``"reference"`` (the numpy filters of
+    :mod:`hil.estimation.ukf` and :mod:`hil.estimation.ekf`, which define the result).
     """
     f = scenario.filter
     sc = scenario.spacecraft
@@ -217,12 +221,17 @@ def build_filter(scenario: Scenario, *, field_nmax: int | None = None) -> Filter
             else GateConfig(threshold=f.gate_nis, warmup_updates=f.gate_warmup_updates))
     state = FilterState(0.0, x0, P0)
     constraint = bstar_clamp(layout, f.bstar_bounds)
+    if implementation not in IMPLEMENTATIONS:
+        raise ConfigError(f"filter implementation {implementation!r}: allowed {', '.join(IMPLEMENTATIONS)}")
+    compiled = implementation == "compiled"
     filt: UnscentedKalmanFilter | ExtendedKalmanFilter
     if f.type == "ukf":
-        filt = UnscentedKalmanFilter(process, measurement, state, alpha=f.alpha, beta=f.beta, kappa=f.kappa,
-                                     gate=gate, state_constraint=constraint)
+        ukf_cls = CompiledUKF if compiled else UnscentedKalmanFilter
+        filt = ukf_cls(process, measurement, state, alpha=f.alpha, beta=f.beta, kappa=f.kappa, gate=gate,
+                       state_constraint=constraint)
     else:
-        filt = ExtendedKalmanFilter(process, measurement, state, gate=gate, state_constraint=constraint)
+        ekf_cls = CompiledEKF if compiled else ExtendedKalmanFilter
+        filt = ekf_cls(process, measurement, state, gate=gate, state_constraint=constraint)
     if layout.n_consider:
         filt.consider = layout.consider
     if f.step_window:

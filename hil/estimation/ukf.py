@@ -460,6 +460,21 @@ class _GatedFilter:
                        H: FloatArray | None) -> FloatArray:
         raise NotImplementedError  # pragma: no cover
 
+    def _posterior(self, K: FloatArray, S: FloatArray, Pxy: FloatArray, Pyy: FloatArray, H: FloatArray | None,
+                   nu: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, RepairRecord | None]:
+        """Posterior ``(x̂ (n,), P̂ (n, n), its lower Cholesky factor, repair)`` of an accepted update
+        (before the state constraint); ``K`` (n, m) already has the consider rows zeroed."""
+        x1 = self._x + K @ nu
+        if self.consider is None:
+            P_post = self._posterior_cov(K, S, Pxy, Pyy, H)
+        else:
+            # any gain: P − K P_xyᵀ − P_xy Kᵀ + K S Kᵀ.  With the consider rows of K zeroed this leaves
+            # P_cc unchanged, gives P_xc − K_x P_cyᵀ, and P_xx − P_xy,x S⁻¹ P_xy,xᵀ as without them.
+            KS = K @ S
+            P_post = self._P - K @ Pxy.T - Pxy @ K.T + KS @ K.T
+        P1, chol, rep = robust_cholesky(P_post, stage="update", fallback_variances=np.diagonal(self._P))
+        return x1, P1, chol, rep
+
     def _reject_early(self, reason: str, m: int, y: FloatArray, y_pred: FloatArray | None,
                       S: FloatArray | None = None, S_nom: FloatArray | None = None,
                       label: str = "") -> UpdateResult:
@@ -523,20 +538,12 @@ class _GatedFilter:
         if self.consider is not None:  # Schmidt: the consider parameters get no gain
             K = K.copy()
             K[self.consider] = 0.0
-        x1 = self._x + K @ nu
+        x1, P1, chol, rep = self._posterior(K, S, Pxy, Pyy, H, nu)
         constrained = False
         if self.state_constraint is not None:
             xc = np.asarray(self.state_constraint(x1), dtype=float)
             constrained = xc is not x1 and not np.array_equal(xc, x1)  # identity: unchanged, no compare
             x1 = xc
-        if self.consider is None:
-            P_post = self._posterior_cov(K, S, Pxy, Pyy, H)
-        else:
-            # any gain: P − K P_xyᵀ − P_xy Kᵀ + K S Kᵀ.  With the consider rows of K zeroed this leaves
-            # P_cc unchanged, gives P_xc − K_x P_cyᵀ, and P_xx − P_xy,x S⁻¹ P_xy,xᵀ as without them.
-            KS = K @ S
-            P_post = self._P - K @ Pxy.T - Pxy @ K.T + KS @ K.T
-        P1, chol, rep = robust_cholesky(P_post, stage="update", fallback_variances=np.diagonal(self._P))
         self._x = _readonly(x1)
         self._P = _readonly(P1)
         self._chol = chol
