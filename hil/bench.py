@@ -15,7 +15,11 @@ What is measured (all on the shipped recording ``recordings/magsat-1980-02-02``,
   filter, so the environment and IGRF caches are filled inside the timed pass as in a real run;
   the figure is that pass's total / N (amortised mean), the minimum over ``K`` passes (default 3;
   the machine is shared); the per-update median is reported beside it.  A throw-away filter of each
-  kind runs first (numba compilation or cache loading, reported as ``warmup_s``).
+  kind runs first (numba compilation or cache loading, reported as ``warmup_s``).  The figures are
+  those of the default, compiled filters (:mod:`hil.estimation.compiled`); the numpy reference
+  filters run in the same passes (``ukf_update_reference_us``, ``ekf_update_reference_us``, their
+  ratios ``*_compiled_speedup``, and ``reference_agreement_m``: largest position difference between
+  the two UKFs after the pass).
 * **FilterPy peer** (``filterpy_ukf_update_us``, ``speedup_vs_filterpy``): the *same* UKF step
   through ``filterpy.kalman.UnscentedKalmanFilter`` with ``MerweScaledSigmaPoints(L, α, β, κ = 3 − L)``
   and our model functions called the way FilterPy calls them — ``fx(x, dt)`` on ONE sigma point
@@ -32,11 +36,16 @@ What is measured (all on the shipped recording ``recordings/magsat-1980-02-02``,
   ``filterpy_agreement_m`` (largest position difference after the pass) shows it.  What FilterPy
   does not do and we do: symmetrisation and a Cholesky check with repair of every covariance, the
   NIS gate (off here), the B* state constraint; FilterPy inverts S where we solve.
+* **FilterPy with pure-numpy models** (``filterpy_numpy_ukf_update_us``, ``speedup_vs_filterpy_numpy``):
+  the same FilterPy filter with ``fx``/``hx`` of :class:`hil.bench_models.NumpyOrbitModels` — the
+  same models written in numpy for one state per call, as a FilterPy user writes them.  One pass
+  over the first 40 samples (it costs tens of ms per update); ``filterpy_numpy_agreement_m`` is the
+  largest position difference to the FilterPy pass with our models over the same samples.
 * **``estimate_48h_12s_s``**: wall time of :func:`hil.estimate.estimate` (what ``hil estimate DIR``
   runs, with ``run.mcap`` and ``run.rrd`` written and the truth comparison on, no progress bar) over
   the whole recording (48 h at 12 s, 14,401 samples), measured after a warm-up call on a 0.5 h arc of
   the same recording (``estimate_warmup_s``: numba cache loading, imports — compile time apart).
-  Beside it ``estimate_48h_12s_pipeline_only_s``: the same without outputs and truth.
+  Beside it ``estimate_48h_12s_pipeline_s``: the same without outputs and truth.
 * **Service** (``service_frames_per_s``, ``service_frames_lost``, ``latency_p50_ms``,
   ``latency_p99_ms``): ``hil serve`` as its own process on udp_multicast with a private multicast
   group and port (a ``--can-config`` INI), zenoh on a private loopback port, MCAP and RRD written.
@@ -103,12 +112,15 @@ __all__ = [
 BENCH_KEYS: tuple[str, ...] = (
     "ukf_update_us", "ekf_update_us", "ukf_over_ekf", "filterpy_ukf_update_us", "speedup_vs_filterpy",
     "estimate_48h_12s_s", "service_frames_per_s", "service_frames_lost", "latency_p50_ms", "latency_p99_ms",
+    "estimate_48h_12s_pipeline_s",
 )
 #: Targets (README / issue 7): a target is met when the measured value is on the right side of it.
 TARGETS: dict[str, tuple[str, float]] = {
-    "ukf_over_ekf": ("<=", 1.5),
+    "ukf_update_us": ("<=", 60.0),
+    "ukf_over_ekf": ("<=", 1.2),
     "speedup_vs_filterpy": (">=", 100.0),
-    "estimate_48h_12s_s": ("<=", 3.0),
+    "estimate_48h_12s_s": ("<=", 4.0),
+    "estimate_48h_12s_pipeline_s": ("<=", 1.0),
     "service_frames_per_s": (">=", 2000.0),
     "latency_p99_ms": ("<=", 10.0),
 }
@@ -221,8 +233,11 @@ def _time_ours(bundle: Any, samples: Sequence[Any]) -> tuple[float, float, Any]:
     return total / len(t) / 1e3, float(np.median(per)) / 1e3, np.array(f.x)
 
 
-def _time_filterpy(bundle: Any, samples: Sequence[Any]) -> tuple[float, float, Any]:
-    """The same pass through FilterPy's UKF with augmented noise emulated (module docstring)."""
+def _time_filterpy(bundle: Any, samples: Sequence[Any], models: str = "ours") -> tuple[float, float, Any]:
+    """The same pass through FilterPy's UKF with augmented noise emulated (module docstring).
+
+    ``models``: ``"ours"`` (the filter's compiled models, one point per call) or ``"numpy"``
+    (:class:`hil.bench_models.NumpyOrbitModels`, pure numpy)."""
     import numpy as np
     from filterpy.kalman import MerweScaledSigmaPoints
     from filterpy.kalman import UnscentedKalmanFilter as FilterPyUKF
@@ -235,13 +250,24 @@ def _time_filterpy(bundle: Any, samples: Sequence[Any]) -> tuple[float, float, A
     L = n + q
     Qw = np.asarray(proc.process_noise_cov(0.0, 1.0), dtype=float)
 
-    def fx(xa: Any, dt: float, t0_s: float, t1_s: float) -> Any:
-        out = np.zeros(L)
-        out[:n] = proc.propagate(xa[None, :n], xa[None, n:], t0_s, t1_s)[0]
-        return out
+    if models == "numpy":
+        from hil.bench_models import NumpyOrbitModels
 
-    def hx(xa: Any, model: Any, t_s: float) -> Any:
-        return model.predict(xa[None, :n], t_s)[0]
+        nm = NumpyOrbitModels(bundle)
+
+        def fx(xa: Any, dt: float, t0_s: float, t1_s: float) -> Any:
+            return nm.fx(xa, dt, t0_s, t1_s)
+
+        def hx(xa: Any, model: Any, t_s: float) -> Any:
+            return nm.hx(xa, model.attitude_matrix, t_s)
+    else:
+        def fx(xa: Any, dt: float, t0_s: float, t1_s: float) -> Any:
+            out = np.zeros(L)
+            out[:n] = proc.propagate(xa[None, :n], xa[None, n:], t0_s, t1_s)[0]
+            return out
+
+        def hx(xa: Any, model: Any, t_s: float) -> Any:
+            return model.predict(xa[None, :n], t_s)[0]
 
     pts = MerweScaledSigmaPoints(L, alpha=ukf.alpha, beta=ukf.beta, kappa=resolve_kappa(ukf.kappa, L))
     fp = FilterPyUKF(dim_x=L, dim_z=1, dt=1.0, hx=hx, fx=fx, points=pts)
@@ -276,8 +302,11 @@ def _time_filterpy(bundle: Any, samples: Sequence[Any]) -> tuple[float, float, A
     return total / len(t) / 1e3, float(np.median(per)) / 1e3, np.array(fp.x[:n])
 
 
-def filter_costs(rec_dir: str | Path, n_samples: int = 300, repeats: int = 3) -> dict[str, Any]:
-    """UKF, EKF and FilterPy-UKF cost per measurement update (module docstring), in one run."""
+def filter_costs(rec_dir: str | Path, n_samples: int = 300, repeats: int = 3,
+                 numpy_samples: int = 40) -> dict[str, Any]:
+    """UKF, EKF (compiled and reference) and FilterPy-UKF cost per measurement update (module
+    docstring), in one run.  The FilterPy pass with pure-numpy models runs over the first
+    ``numpy_samples`` samples only (it costs tens of ms per update); its figure is that pass's mean."""
     import numpy as np
 
     from hil.estimation.setup import build_filter
@@ -287,33 +316,49 @@ def filter_costs(rec_dir: str | Path, n_samples: int = 300, repeats: int = 3) ->
     base = load_scenario(d / "scenario.toml")
     samples = _load_samples(d / "frames.log", n_samples)
     scen = {k: bench_scenario(base, k) for k in ("ukf", "ekf")}
+    impls = {"ukf": ("ukf", "compiled"), "ekf": ("ekf", "compiled"),
+             "ukf_reference": ("ukf", "reference"), "ekf_reference": ("ekf", "reference")}
     w0 = time.perf_counter()
-    for k in ("ukf", "ekf"):  # compile or load the kernels; fill nothing that the timed passes reuse
-        _time_ours(build_filter(scen[k]), samples[:3])
+    for kind, impl in impls.values():  # compile or load the kernels; fill nothing the timed passes reuse
+        _time_ours(build_filter(scen[kind], implementation=impl), samples[:3])
     warm = time.perf_counter() - w0
-    runs: dict[str, list[tuple[float, float]]] = {"ukf": [], "ekf": [], "filterpy": []}
-    agreement = math.nan
-    x_ours = x_fp = None
-    for _ in range(max(1, repeats)):
-        for k in ("ukf", "ekf"):
-            mean, med, x = _time_ours(build_filter(scen[k]), samples)
-            runs[k].append((mean, med))
-            if k == "ukf":
+    runs: dict[str, list[tuple[float, float]]] = {k: [] for k in (*impls, "filterpy", "filterpy_numpy")}
+    agreement = agreement_np = agreement_ref = math.nan
+    x_ours: Any = None
+    n_np = max(1, min(numpy_samples, len(samples)))
+    for rep in range(max(1, repeats)):
+        for key, (kind, impl) in impls.items():
+            mean, med, x = _time_ours(build_filter(scen[kind], implementation=impl), samples)
+            runs[key].append((mean, med))
+            if key == "ukf":
                 x_ours = x
+            elif key == "ukf_reference" and x_ours is not None:
+                agreement_ref = float(np.max(np.abs(x[:3] - x_ours[:3])))
         mean, med, x_fp = _time_filterpy(build_filter(scen["ukf"]), samples)
         runs["filterpy"].append((mean, med))
         if x_ours is not None:
             agreement = float(np.max(np.abs(x_fp[:3] - x_ours[:3])))
+        if rep == 0:  # one pass: it is slow, and its spread is far below its distance to ours
+            mean, med, x_np = _time_filterpy(build_filter(scen["ukf"]), samples[:n_np], models="numpy")
+            runs["filterpy_numpy"].append((mean, med))
+            _, _, x_fp_short = _time_filterpy(build_filter(scen["ukf"]), samples[:n_np])
+            agreement_np = float(np.max(np.abs(x_np[:3] - x_fp_short[:3])))
 
     def best(k: str) -> tuple[float, float]:
         return min(runs[k])
 
-    ukf, ekf, fpy = best("ukf"), best("ekf"), best("filterpy")
+    ukf, ekf, fpy, fnp = best("ukf"), best("ekf"), best("filterpy"), best("filterpy_numpy")
+    ukf_ref, ekf_ref = best("ukf_reference"), best("ekf_reference")
     return {"ukf_update_us": ukf[0], "ekf_update_us": ekf[0], "ukf_over_ekf": ukf[0] / ekf[0],
             "filterpy_ukf_update_us": fpy[0], "speedup_vs_filterpy": fpy[0] / ukf[0],
+            "filterpy_numpy_ukf_update_us": fnp[0], "speedup_vs_filterpy_numpy": fnp[0] / ukf[0],
+            "ukf_update_reference_us": ukf_ref[0], "ekf_update_reference_us": ekf_ref[0],
+            "ukf_compiled_speedup": ukf_ref[0] / ukf[0], "ekf_compiled_speedup": ekf_ref[0] / ekf[0],
             "ukf_update_median_us": ukf[1], "ekf_update_median_us": ekf[1],
-            "filterpy_ukf_update_median_us": fpy[1], "filterpy_agreement_m": agreement,
-            "filter_samples": len(samples), "filter_repeats": max(1, repeats), "filter_warmup_s": warm,
+            "filterpy_ukf_update_median_us": fpy[1], "filterpy_numpy_ukf_update_median_us": fnp[1],
+            "filterpy_agreement_m": agreement, "filterpy_numpy_agreement_m": agreement_np,
+            "reference_agreement_m": agreement_ref, "filter_samples": len(samples),
+            "filterpy_numpy_samples": n_np, "filter_repeats": max(1, repeats), "filter_warmup_s": warm,
             "filter_case": "E + x bias (L = 13), acquisition off, gate off, 12 s samples",
             "filter_all_passes_us": {k: [r[0] for r in v] for k, v in runs.items()}}
 
@@ -361,7 +406,7 @@ def estimate_timing(rec_dir: str | Path, work_dir: str | Path, quick: bool = Fal
     bare = time.perf_counter() - t0
     scale = SAMPLES_48H_12S / n if (quick and n) else 1.0
     out: dict[str, Any] = {
-        "estimate_48h_12s_s": full * scale, "estimate_48h_12s_pipeline_only_s": bare * scale,
+        "estimate_48h_12s_s": full * scale, "estimate_48h_12s_pipeline_s": bare * scale,
         "estimate_warmup_s": warm, "estimate_samples": n,
         "estimate_pipeline_wall_s": float(res.summary.get("pipeline_wall_time_s", math.nan)) * scale,
         "estimate_us_per_sample": full / n * 1e6 if n else math.nan,
@@ -691,15 +736,20 @@ def format_table(r: dict[str, Any]) -> str:
         return f"{e['target']} ({'met' if e['met'] else 'not met' if e['met'] is not None else '—'})"
 
     rows = [
-        ("UKF update (Case E + 1 bias, 12 s)", _fmt(r.get("ukf_update_us"), " µs"), ""),
+        ("UKF update (Case E + 1 bias, 12 s)", _fmt(r.get("ukf_update_us"), " µs"), tgt("ukf_update_us")),
         ("EKF update (same case)", _fmt(r.get("ekf_update_us"), " µs"), ""),
         ("UKF / EKF", _fmt(r.get("ukf_over_ekf"), "", 2), tgt("ukf_over_ekf")),
+        ("  … numpy reference UKF / EKF (same run)", f"{_fmt(r.get('ukf_update_reference_us'), ' µs')} / "
+         f"{_fmt(r.get('ekf_update_reference_us'), ' µs')}", ""),
         ("FilterPy UKF update (same models, per point)", _fmt(r.get("filterpy_ukf_update_us"), " µs"), ""),
         ("speed-up vs FilterPy", _fmt(r.get("speedup_vs_filterpy"), "×", 1), tgt("speedup_vs_filterpy")),
         ("FilterPy vs ours, position after the pass", _fmt(r.get("filterpy_agreement_m"), " m", 6), ""),
+        ("FilterPy UKF update, pure-numpy models", _fmt(r.get("filterpy_numpy_ukf_update_us"), " µs"), ""),
+        ("speed-up vs FilterPy, pure-numpy models", _fmt(r.get("speedup_vs_filterpy_numpy"), "×", 1), ""),
         ("`hil estimate` 48 h at 12 s, MCAP + RRD + truth", _fmt(r.get("estimate_48h_12s_s"), " s", 2),
          tgt("estimate_48h_12s_s")),
-        ("  … pipeline only (no outputs)", _fmt(r.get("estimate_48h_12s_pipeline_only_s"), " s", 2), ""),
+        ("  … pipeline only (no outputs)", _fmt(r.get("estimate_48h_12s_pipeline_s"), " s", 2),
+         tgt("estimate_48h_12s_pipeline_s")),
         ("  … warm-up call on 0.5 h (compile/cache)", _fmt(r.get("estimate_warmup_s"), " s", 2), ""),
         ("service throughput, zero loss", _fmt(r.get("service_frames_per_s"), " frames/s", 0),
          tgt("service_frames_per_s")),

@@ -178,3 +178,19 @@ def test_stage_arrays_equal_the_process_models_geometry(scenario: Scenario) -> N
         np.testing.assert_array_equal(suns, se.sun_j2000_m)
         np.testing.assert_array_equal(moons, se.moon_j2000_m)
         t += dt
+
+
+def test_attitude_binding_equals_quat_to_matrix() -> None:
+    """The per-sample attitude matrix (scalar arithmetic) is quat_to_matrix's, bit for bit."""
+    from hil.estimation.field_measurement import FieldMeasurementModel
+    from hil.physics.attitude import quat_to_matrix
+
+    rng = np.random.default_rng(7)
+    for _ in range(500):
+        q = rng.standard_normal(4) * rng.uniform(0.01, 100.0)
+        np.testing.assert_array_equal(FieldMeasurementModel._attitude(q), quat_to_matrix(q))
+    from hil.errors import EstimationError
+
+    for bad in ([0.0, 0.0, 0.0, 0.0], [1.0, math.nan, 0.0, 0.0], [1.0, 0.0, 0.0]):
+        with pytest.raises(EstimationError):
+            FieldMeasurementModel._attitude(bad)

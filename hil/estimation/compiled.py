@@ -57,16 +57,35 @@ from numpy.typing import NDArray
 from hil.estimation.ekf import ExtendedKalmanFilter
 from hil.estimation.field_measurement import FieldMeasurementModel
 from hil.estimation.orbit_process import (
+    _BOWRING_ITERATIONS,
+    _F_BFIXED,
+    _F_BHI,
+    _F_BLO,
+    _F_COSEXP,
+    _F_COSLAG,
+    _F_GM,
+    _F_GMMOON,
+    _F_GMSUN,
+    _F_OMEGA,
+    _F_RADIUS,
+    _F_SINLAG,
+    _F_SRPK,
+    _I_BSTATE,
+    _I_DEG,
+    _I_DRAG,
+    _I_ORD,
+    _I_SRP,
+    _I_THIRD,
     EnvironmentCache,
     OrbitProcessModel,
-    _rk4_batch,
     _rk4_stm,
     rk4_substeps,
 )
 from hil.estimation.sigma_points import RepairRecord, robust_cholesky, try_cholesky
 from hil.estimation.ukf import FilterState, PredictRecord, UnscentedKalmanFilter
-from hil.geomag.igrf import field_at_point, field_gradient_at_point
-from hil.physics.constants import IGRF_REFERENCE_RADIUS_M
+from hil.geomag.igrf import field_gradient_at_point
+from hil.physics.constants import IGRF_REFERENCE_RADIUS_M, WGS84_A_M, WGS84_F
+from hil.physics.frames import WGS84_B_M, WGS84_E2
 
 __all__ = ["IMPLEMENTATIONS", "CompiledEKF", "CompiledUKF", "StageArrays"]
 
@@ -119,6 +138,244 @@ def _symmetrise_into(A, out):  # pragma: no cover - compiled
 # --------------------------------------------------------------------------------------------------
 # UKF predict
 # --------------------------------------------------------------------------------------------------
+
+
+@njit(cache=True)
+def _accel_points(R, V, Bs, mk, sunk, moonk, g1, ta, tb, tsect, hp_h, hp_lmin, hp_lmax, hp_imin, hp_imax, fp,
+                  ip, vv, ww, ri, tmp, A):  # pragma: no cover - compiled
+    """Acceleration ``A`` (3, N) m/s², J2000, of N states (``R``, ``V`` (3, N), B* ``Bs`` (N,)) at one stage.
+
+    The forces of :func:`hil.estimation.orbit_process._accel_point` (without gradient), the points in
+    the innermost loop so that the arithmetic runs on vectors of points.  Same operations in the same
+    order, except the geodetic latitude of the drag term: Bowring's two iterations with the sines and
+    cosines of the atan2 angles taken algebraically (x/√(x² + y²)), and the third-body factor
+    (1 + q)^1.5 as (1 + q)√(1 + q) — rounding-level differences.  Scratch: ``vv``, ``ww``
+    (deg+2, deg+2, N), ``ri`` (3, N), ``tmp`` (8, N).
+    """
+    N = R.shape[1]
+    deg = ip[_I_DEG] + 1
+    order = ip[_I_ORD] + 1
+    radius = fp[_F_RADIUS]
+    scale = fp[_F_GM] / (radius * radius)
+    for i in range(3):
+        for p in range(N):
+            ri[i, p] = mk[i, 0] * R[0, p] + mk[i, 1] * R[1, p] + mk[i, 2] * R[2, p]
+    rho = tmp[0]
+    xt = tmp[1]
+    yt = tmp[2]
+    zt = tmp[3]
+    rho2 = tmp[4]
+    for p in range(N):
+        r2 = ri[0, p] * ri[0, p] + ri[1, p] * ri[1, p] + ri[2, p] * ri[2, p]
+        rho[p] = radius / math.sqrt(r2)
+        xt[p] = ri[0, p] * radius / r2
+        yt[p] = ri[1, p] * radius / r2
+        zt[p] = ri[2, p] * radius / r2
+        rho2[p] = rho[p] * rho[p]
+    mtop = min(order, deg)
+    for m in range(mtop + 1):
+        if m == 0:
+            for p in range(N):
+                vv[0, 0, p] = rho[p]
+                ww[0, 0, p] = 0.0
+        else:
+            ts = tsect[m]
+            for p in range(N):
+                vp = vv[m - 1, m - 1, p]
+                wp = ww[m - 1, m - 1, p]
+                vv[m, m, p] = ts * (xt[p] * vp - yt[p] * wp)
+                ww[m, m, p] = ts * (xt[p] * wp + yt[p] * vp)
+        if m + 1 <= deg:
+            t1 = ta[m + 1, m]
+            for p in range(N):
+                vv[m + 1, m, p] = t1 * zt[p] * vv[m, m, p]
+                ww[m + 1, m, p] = t1 * zt[p] * ww[m, m, p]
+        for n in range(m + 2, deg + 1):
+            a_ = ta[n, m]
+            b_ = tb[n, m]
+            for p in range(N):
+                vv[n, m, p] = a_ * zt[p] * vv[n - 1, m, p] - b_ * rho2[p] * vv[n - 2, m, p]
+                ww[n, m, p] = a_ * zt[p] * ww[n - 1, m, p] - b_ * rho2[p] * ww[n - 2, m, p]
+    ai = tmp[5:8]
+    for i in range(3):
+        for p in range(N):
+            ai[i, p] = 0.0
+        for n in range(deg + 1):
+            for m in range(min(n, order) + 1):
+                c0 = g1[i, 0, n, m]
+                c1 = g1[i, 1, n, m]
+                for p in range(N):
+                    ai[i, p] += c0 * vv[n, m, p] + c1 * ww[n, m, p]
+        for p in range(N):
+            ai[i, p] = scale * ai[i, p]
+    for i in range(3):
+        for p in range(N):
+            A[i, p] = mk[0, i] * ai[0, p] + mk[1, i] * ai[1, p] + mk[2, i] * ai[2, p]
+    # ---- drag (Harris–Priester, co-rotating atmosphere)
+    if ip[_I_DRAG] != 0:
+        sx, sy, sz = sunk[0], sunk[1], sunk[2]
+        sn = math.sqrt(sx * sx + sy * sy + sz * sz)
+        ex = (fp[_F_COSLAG] * sx - fp[_F_SINLAG] * sy) / sn
+        ey = (fp[_F_SINLAG] * sx + fp[_F_COSLAG] * sy) / sn
+        ez = sz / sn
+        half_n = 0.5 * fp[_F_COSEXP]
+        om = fp[_F_OMEGA]
+        a_e = WGS84_A_M
+        b_e = WGS84_B_M
+        e2 = WGS84_E2
+        ep2 = e2 / (1.0 - e2)
+        omf = 1.0 - WGS84_F
+        k_last = hp_h.shape[0] - 2
+        h0 = hp_h[0]
+        bstate = ip[_I_BSTATE] != 0
+        hgt = tmp[0]
+        dens = tmp[1]
+        # geodetic height: arithmetic only, vectorised over the points
+        for p in range(N):
+            x, y, z = ri[0, p], ri[1, p], ri[2, p]
+            pp = math.sqrt(x * x + y * y)
+            u0 = omf * pp
+            d0 = math.sqrt(z * z + u0 * u0)
+            sb = z / d0
+            cb = u0 / d0
+            sl = 0.0
+            cl = 1.0
+            for _ in range(_BOWRING_ITERATIONS):
+                num = z + ep2 * b_e * sb * sb * sb
+                den = pp - e2 * a_e * cb * cb * cb
+                dd = math.sqrt(num * num + den * den)
+                sl = num / dd
+                cl = den / dd
+                u1 = omf * sl
+                d1 = math.sqrt(u1 * u1 + cl * cl)
+                sb = u1 / d1
+                cb = cl / d1
+            hv = pp * cl + z * sl - a_e * math.sqrt(1.0 - e2 * sl * sl)
+            hgt[p] = hv if hv >= h0 else h0
+        # table interval (binary search, as searchsorted(side="right") − 1, clipped) and the exponentials
+        n_tab = hp_h.shape[0]
+        for p in range(N):
+            hv = hgt[p]
+            lo = 0
+            hi = n_tab
+            while lo < hi:
+                mid = (lo + hi) >> 1
+                if hp_h[mid] <= hv:
+                    lo = mid + 1
+                else:
+                    hi = mid
+            idx = lo - 1
+            if idx < 0:
+                idx = 0
+            elif idx > k_last:
+                idx = k_last
+            dh = hv - hp_h[idx]
+            rho_lo = math.exp(hp_lmin[idx] - dh * hp_imin[idx])
+            rho_hi = math.exp(hp_lmax[idx] - dh * hp_imax[idx])
+            hgt[p] = rho_lo
+            dens[p] = rho_hi
+        for p in range(N):
+            rho_lo = hgt[p]
+            rho_hi = dens[p]
+            rx, ry, rz = R[0, p], R[1, p], R[2, p]
+            rn = math.sqrt(rx * rx + ry * ry + rz * rz)
+            c2 = 0.5 * (1.0 + (rx * ex + ry * ey + rz * ez) / rn)
+            if c2 < 0.0:
+                c2 = 0.0
+            cpow = c2 * c2 if half_n == 2.0 else c2**half_n
+            rho_p = rho_lo + (rho_hi - rho_lo) * cpow
+            if bstate:
+                b = Bs[p]
+                if b < fp[_F_BLO]:
+                    b = fp[_F_BLO]
+                elif b > fp[_F_BHI]:
+                    b = fp[_F_BHI]
+            else:
+                b = fp[_F_BFIXED]
+            wx = V[0, p] + om * ry
+            wy = V[1, p] - om * rx
+            wz = V[2, p]
+            speed = math.sqrt(wx * wx + wy * wy + wz * wz)
+            c = -0.5 * b * rho_p * speed
+            A[0, p] += c * wx
+            A[1, p] += c * wy
+            A[2, p] += c * wz
+    # ---- third bodies (Battin's form)
+    if ip[_I_THIRD] != 0:
+        for body in range(2):
+            s = sunk if body == 0 else moonk
+            gmb = fp[_F_GMSUN] if body == 0 else fp[_F_GMMOON]
+            sx, sy, sz = s[0], s[1], s[2]
+            ss = sx * sx + sy * sy + sz * sz
+            for p in range(N):
+                rx, ry, rz = R[0, p], R[1, p], R[2, p]
+                dx, dy, dz = sx - rx, sy - ry, sz - rz
+                d = math.sqrt(dx * dx + dy * dy + dz * dz)
+                q = (rx * (rx - 2.0 * sx) + ry * (ry - 2.0 * sy) + rz * (rz - 2.0 * sz)) / ss
+                q1 = 1.0 + q
+                fq = q * (3.0 + 3.0 * q + q * q) / (1.0 + q1 * math.sqrt(q1))
+                cc = -gmb / (d * d * d)
+                A[0, p] += cc * (rx + fq * sx)
+                A[1, p] += cc * (ry + fq * sy)
+                A[2, p] += cc * (rz + fq * sz)
+    # ---- SRP, cannonball, no shadow
+    if ip[_I_SRP] != 0:
+        for p in range(N):
+            ex2, ey2, ez2 = R[0, p] - sunk[0], R[1, p] - sunk[1], R[2, p] - sunk[2]
+            d2 = ex2 * ex2 + ey2 * ey2 + ez2 * ez2
+            d = math.sqrt(d2)
+            cs = fp[_F_SRPK] / d2 / d
+            A[0, p] += cs * ex2
+            A[1, p] += cs * ey2
+            A[2, p] += cs * ez2
+
+
+@njit(cache=True)
+def _rk4_points(Y, Wacc, Wb, has_b, nsub, h, ms, suns, moons, g1, ta, tb, tsect, hp_h, hp_lmin, hp_lmax,
+                hp_imin, hp_imax, fp, ip):  # pragma: no cover - compiled
+    """RK4 of N dynamic states ``Y`` (nd, N) = [r; v; (B*)] in place, with constant noise ``Wacc`` (3, N)
+    m/s² and B* rates ``Wb`` (N,), over ``nsub`` steps of ``h`` (stage geometry ``ms, suns, moons``
+    at t₀ + k h/2): the integrator of :func:`hil.estimation.orbit_process._rk4_batch`, points innermost."""
+    nd = Y.shape[0]
+    N = Y.shape[1]
+    deg = ip[_I_DEG] + 1
+    vv = np.zeros((deg + 1, deg + 1, N))
+    ww = np.zeros((deg + 1, deg + 1, N))
+    ri = np.empty((3, N))
+    tmp = np.empty((8, N))
+    Yt = np.empty((nd, N))
+    Ks = np.empty((4, nd, N))
+    A = np.empty((3, N))
+    for s in range(nsub):
+        st = 2 * s
+        for k in range(4):
+            if k == 0:
+                for i in range(nd):
+                    for p in range(N):
+                        Yt[i, p] = Y[i, p]
+                sti = st
+            else:
+                f = 0.5 * h if k < 3 else h
+                Kp = Ks[k - 1]
+                for i in range(nd):
+                    for p in range(N):
+                        Yt[i, p] = Y[i, p] + f * Kp[i, p]
+                sti = st + 1 if k < 3 else st + 2
+            _accel_points(Yt[0:3], Yt[3:6], Yt[6] if has_b else Yt[0], ms[sti], suns[sti], moons[sti], g1, ta,
+                          tb, tsect, hp_h, hp_lmin, hp_lmax, hp_imin, hp_imax, fp, ip, vv, ww, ri, tmp, A)
+            Kk = Ks[k]
+            for i in range(3):
+                for p in range(N):
+                    Kk[i, p] = Yt[3 + i, p]
+                    Kk[3 + i, p] = A[i, p] + Wacc[i, p]
+            if has_b:
+                for p in range(N):
+                    Kk[6, p] = Wb[p]
+        h6 = h / 6.0
+        for i in range(nd):
+            for p in range(N):
+                Y[i, p] = Y[i, p] + h6 * (Ks[0, i, p] + 2.0 * Ks[1, i, p] + 2.0 * Ks[2, i, p] + Ks[3, i, p])
+
 
 
 @njit(cache=True)
@@ -214,21 +471,24 @@ def _ukf_predict_kernel(x, chol, sq_in, use_rsw, rsw_var, gamma, wm0, wc0, w, nd
         else:
             src[p] = n_u
             n_u += 1
-    xu = np.empty((n_u, n))
-    wu = np.empty((n_u, q))
+    Yu = np.empty((nd, n_u))
+    Wu = np.empty((3, n_u))
+    Wbu = np.zeros(n_u)
     for p in range(N):
         k = src[p]
         if k >= 0:
-            for i in range(n):
-                xu[k, i] = chi_x[p, i]
-            for i in range(q):
-                wu[k, i] = chi_w[p, i]
-    out = _rk4_batch(xu, wu, nd, has_b, i_bias, n_bias, j_wb, j_wbias, nsub, h, ms, suns, moons, g1, g2, ta,
-                     tb, tsect, hp_h, hp_lmin, hp_lmax, hp_imin, hp_imax, fp, ip)
+            for i in range(nd):
+                Yu[i, k] = chi_x[p, i]
+            for i in range(3):
+                Wu[i, k] = chi_w[p, i]
+            if has_b:
+                Wbu[k] = chi_w[p, j_wb]
+    _rk4_points(Yu, Wu, Wbu, has_b, nsub, h, ms, suns, moons, g1, ta, tb, tsect, hp_h, hp_lmin, hp_lmax,
+                hp_imin, hp_imax, fp, ip)
     for p in range(N):
         k = src[p] if src[p] >= 0 else 0
         for i in range(nd):
-            X1[p, i] = out[k, i]
+            X1[p, i] = Yu[i, k]
         for i in range(n_bias):
             X1[p, i_bias + i] = chi_x[p, i_bias + i] + chi_w[p, j_wbias + i]
         for i in range(n_ext):
@@ -285,49 +545,93 @@ def _ring_basis(rx, ry, rz, ax, ay, az, qi, e):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _field_u(r0, r1, r2, bias3, e_amp, M, Cm, cb, nmax, has_ext, axis, qi, work, bi, ri, ev, u):
-    # pragma: no cover - compiled
-    """u = C B_ITRF(M r) + b [+ e C E(M r)] (body frame or ITRF when C = I), nT, into ``u`` (3,)."""
+def _field_points(ri, cb, nmax, V, W, B):  # pragma: no cover - compiled
+    """B (3, N) nT, ITRF, of the IGRF synthesis ``cb`` at N ITRF points ``ri`` (3, N) m: the solid
+    harmonics and contraction of :func:`hil.geomag.igrf.field_at_point` (same operations, same order),
+    the points innermost.  Scratch ``V``, ``W`` (≥ nmax+2, ≥ nmax+2, N)."""
+    N = ri.shape[1]
+    ndeg = nmax + 1
+    X = np.empty(N)
+    Y = np.empty(N)
+    Z = np.empty(N)
+    inv_r2 = np.empty(N)
+    for p in range(N):
+        X[p] = ri[0, p] / IGRF_REFERENCE_RADIUS_M
+        Y[p] = ri[1, p] / IGRF_REFERENCE_RADIUS_M
+        Z[p] = ri[2, p] / IGRF_REFERENCE_RADIUS_M
+        inv_r2[p] = 1.0 / (X[p] * X[p] + Y[p] * Y[p] + Z[p] * Z[p])
+        V[0, 0, p] = math.sqrt(inv_r2[p])
+        W[0, 0, p] = 0.0
+    for m in range(ndeg + 1):
+        if m > 0:
+            for p in range(N):
+                k = (2.0 * m - 1.0) * inv_r2[p]
+                vp = V[m - 1, m - 1, p]
+                wp = W[m - 1, m - 1, p]
+                V[m, m, p] = k * (X[p] * vp - Y[p] * wp)
+                W[m, m, p] = k * (X[p] * wp + Y[p] * vp)
+        if m + 1 <= ndeg:
+            for p in range(N):
+                k = (2.0 * m + 1.0) * Z[p] * inv_r2[p]
+                V[m + 1, m, p] = k * V[m, m, p]
+                W[m + 1, m, p] = k * W[m, m, p]
+        for n in range(m + 2, ndeg + 1):
+            for p in range(N):
+                k1 = (2.0 * n - 1.0) * Z[p] * inv_r2[p] / (n - m)
+                k2 = (n + m - 1.0) * inv_r2[p] / (n - m)
+                V[n, m, p] = k1 * V[n - 1, m, p] - k2 * V[n - 2, m, p]
+                W[n, m, p] = k1 * W[n - 1, m, p] - k2 * W[n - 2, m, p]
     for i in range(3):
-        ri[i] = M[i, 0] * r0 + M[i, 1] * r1 + M[i, 2] * r2
-    field_at_point(ri[0], ri[1], ri[2], cb, nmax, work, bi)
-    for i in range(3):
-        u[i] = Cm[i, 0] * bi[0] + Cm[i, 1] * bi[1] + Cm[i, 2] * bi[2] + bias3[i]
-    if has_ext:
-        _ring_basis(ri[0], ri[1], ri[2], axis[0], axis[1], axis[2], qi, ev)
-        for i in range(3):
-            u[i] += e_amp * ev[0] * Cm[i, 0] + e_amp * ev[1] * Cm[i, 1] + e_amp * ev[2] * Cm[i, 2]
+        for p in range(N):
+            B[i, p] = 0.0
+        for n in range(ndeg + 1):
+            for m in range(n + 1):
+                c0 = cb[i, 0, n, m]
+                c1 = cb[i, 1, n, m]
+                for p in range(N):
+                    B[i, p] += c0 * V[n, m, p] + c1 * W[n, m, p]
 
 
 @njit(cache=True)
 def _ukf_update_kernel(x, chol, gamma, wm0, wc0, w, M, Cm, cb, nmax, i_bias, n_bias_obs, i_ext, axis, qi,
                        vector, y_pred, Pyy, Pxy):  # pragma: no cover - compiled
-    """Redrawn sigma points (2n + 1) of (x, chol), h at each, ``ŷ (m,)``, ``P_yy (m, m)``, ``P_xy (n, m)``."""
+    """Redrawn sigma points (2n + 1) of (x, chol), h at each, ``ŷ (m,)``, ``P_yy (m, m)``, ``P_xy (n, m)``.
+
+    h = |u| (or u), u = C B_ITRF(M r) + b [+ e C E(M r)], as
+    :meth:`hil.estimation.field_measurement.FieldMeasurementModel.predict`."""
     n = x.shape[0]
     N = 2 * n + 1
     m = y_pred.shape[0]
-    Y = np.empty((N, m))
-    work = np.empty((2, nmax + 2, nmax + 2))
-    bi = np.empty(3)
-    ri = np.empty(3)
-    ev = np.empty(3)
-    u = np.empty(3)
-    b3 = np.zeros(3)
-    xp = np.empty(n)
-    has_ext = i_ext >= 0
+    Xs = np.empty((N, n))
     for p in range(N):
         for i in range(n):
-            xp[i] = x[i]
-        if p > 0:
-            j = (p - 1) % n
-            sgn = 1.0 if p <= n else -1.0
-            for i in range(j, n):
-                d = gamma * chol[i, j]
-                xp[i] = x[i] + d if sgn > 0.0 else x[i] - d
-        for i in range(n_bias_obs):
-            b3[i] = xp[i_bias + i]
-        e_amp = xp[i_ext] if has_ext else 0.0
-        _field_u(xp[0], xp[1], xp[2], b3, e_amp, M, Cm, cb, nmax, has_ext, axis, qi, work, bi, ri, ev, u)
+            Xs[p, i] = x[i]
+    for j in range(n):
+        for i in range(j, n):
+            d = gamma * chol[i, j]
+            Xs[1 + j, i] = x[i] + d
+            Xs[n + 1 + j, i] = x[i] - d
+    ri = np.empty((3, N))
+    for i in range(3):
+        for p in range(N):
+            ri[i, p] = M[i, 0] * Xs[p, 0] + M[i, 1] * Xs[p, 1] + M[i, 2] * Xs[p, 2]
+    V = np.empty((nmax + 2, nmax + 2, N))
+    W = np.empty((nmax + 2, nmax + 2, N))
+    B = np.empty((3, N))
+    _field_points(ri, cb, nmax, V, W, B)
+    Y = np.empty((N, m))
+    u = np.empty(3)
+    ev = np.empty(3)
+    has_ext = i_ext >= 0
+    for p in range(N):
+        for i in range(3):
+            bb = Xs[p, i_bias + i] if i < n_bias_obs else 0.0
+            u[i] = Cm[i, 0] * B[0, p] + Cm[i, 1] * B[1, p] + Cm[i, 2] * B[2, p] + bb
+        if has_ext:
+            e_amp = Xs[p, i_ext]
+            _ring_basis(ri[0, p], ri[1, p], ri[2, p], axis[0], axis[1], axis[2], qi, ev)
+            for i in range(3):
+                u[i] += e_amp * ev[0] * Cm[i, 0] + e_amp * ev[1] * Cm[i, 1] + e_amp * ev[2] * Cm[i, 2]
         if vector:
             for i in range(3):
                 Y[p, i] = u[i]
@@ -657,8 +961,9 @@ def _process_args(proc: OrbitProcessModel) -> tuple[Any, ...]:
 
 
 def _measurement_inputs(model: FieldMeasurementModel, t_s: float, gradient: bool) -> tuple[Any, ...] | None:
-    """``(M, C, cb, cg, i_bias, n_bias_obs, i_ext, axis, q, vector)`` for the kernels, or None when the
-    model needs the reference (consider parameters, no attitude bound where one is needed)."""
+    """``(M, A, cb, cg, i_bias, n_bias_obs, i_ext, axis, q, vector)`` for the kernels (A the attitude
+    body ← J2000, None without one), or None when the model needs the reference (consider
+    parameters, no attitude bound where one is needed)."""
     if model._consider_degree:
         return None
     lay = model.layout
@@ -671,18 +976,34 @@ def _measurement_inputs(model: FieldMeasurementModel, t_s: float, gradient: bool
         A = model.attitude_matrix
         if A is None:
             return None
-        C = A @ M.T
     else:
-        C = _EYE3
+        A = None
     n_obs = lay.n_bias if (model._uses_bias or (model._vector and lay.n_bias > 0)) else 0
     axis = model._ext_axis
     i_ext = lay.external_start if axis is not None else -1
-    return (M, C, cb, cg, lay.bias_start, n_obs, i_ext, _NO_AXIS if axis is None else axis, model._ext_q,
+    return (M, A, cb, cg, lay.bias_start, n_obs, i_ext, _NO_AXIS if axis is None else axis, model._ext_q,
             bool(model._vector))
 
 
 _EYE3 = np.eye(3)
 _EYE3.setflags(write=False)
+
+
+def _body_from_itrf(A: FloatArray | None, M: FloatArray) -> FloatArray:
+    """C = A Mᵀ (body ← ITRF) by :func:`_c_matrix_kernel`, or I₃ without an attitude."""
+    if A is None:
+        return _EYE3
+    C = np.empty((3, 3))
+    _c_matrix_kernel(A, M, C)
+    return C
+
+
+@njit(cache=True)
+def _c_matrix_kernel(A, M, C):  # pragma: no cover - compiled
+    """``C = A Mᵀ`` (3, 3)."""
+    for i in range(3):
+        for j in range(3):
+            C[i, j] = A[i, 0] * M[j, 0] + A[i, 1] * M[j, 1] + A[i, 2] * M[j, 2]
 _NO_AXIS = np.zeros(3)
 _NO_AXIS.setflags(write=False)
 
@@ -791,7 +1112,8 @@ class CompiledUKF(UnscentedKalmanFilter):
                   else None)
         if inputs is None:
             return super()._measurement_moments(model, t_s, m)
-        M, Cm, cb, _, i_bias, n_obs, i_ext, axis, qi, vector = inputs
+        M, A, cb, _, i_bias, n_obs, i_ext, axis, qi, vector = inputs
+        Cm = _body_from_itrf(A, M)
         x = self._x
         n = x.shape[0]
         wts = self.weights(n)
@@ -859,7 +1181,8 @@ class CompiledEKF(ExtendedKalmanFilter):
                   if isinstance(model, FieldMeasurementModel) and model.m == m else None)
         if inputs is None:
             return super()._measurement_moments(model, t_s, m)
-        M, Cm, cb, cg, i_bias, n_obs, i_ext, axis, qi, vector = inputs
+        M, A, cb, cg, i_bias, n_obs, i_ext, axis, qi, vector = inputs
+        Cm = _body_from_itrf(A, M)
         n = self._x.shape[0]
         n_h = model.layout.n_bias if (model._uses_bias or vector) else 0
         y = np.empty(m)

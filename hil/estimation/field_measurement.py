@@ -69,7 +69,6 @@ from hil.geomag.igrf import (
     prepare_synthesis,
 )
 from hil.geomag.low_degree import unit_coefficient_fields_itrf_nT
-from hil.physics.attitude import quat_to_matrix
 from hil.physics.forces import Environment
 from hil.physics.time import Time
 
@@ -247,10 +246,23 @@ class FieldMeasurementModel:
     # ----------------------------------------------------------------- attitude
     @staticmethod
     def _attitude(q: ArrayLike) -> FloatArray:
+        """:func:`~hil.physics.attitude.quat_to_matrix` of one quaternion, in scalar arithmetic (the same
+        operations in the same order, so the same bits, without the array overhead: once per sample)."""
         qa = np.asarray(q, dtype=np.float64).reshape(-1)
-        if qa.shape != (4,) or not np.all(np.isfinite(qa)) or not np.linalg.norm(qa) > 0.0:
+        if qa.shape != (4,):
             raise EstimationError(f"attitude quaternion must be 4 finite numbers, not all zero; got {q!r}")
-        return np.ascontiguousarray(quat_to_matrix(qa))
+        q0, q1, q2, q3 = qa.tolist()
+        s = q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3
+        if not (math.isfinite(s) and s > 0.0):
+            raise EstimationError(f"attitude quaternion must be 4 finite numbers, not all zero; got {q!r}")
+        nrm = math.sqrt(s)
+        q0, q1, q2, q3 = q0 / nrm, q1 / nrm, q2 / nrm, q3 / nrm
+        a00 = q0 * q0 + q1 * q1 - q2 * q2 - q3 * q3
+        a11 = q0 * q0 - q1 * q1 + q2 * q2 - q3 * q3
+        a22 = q0 * q0 - q1 * q1 - q2 * q2 + q3 * q3
+        return np.array([[a00, 2 * (q1 * q2 - q0 * q3), 2 * (q1 * q3 + q0 * q2)],
+                         [2 * (q1 * q2 + q0 * q3), a11, 2 * (q2 * q3 - q0 * q1)],
+                         [2 * (q1 * q3 - q0 * q2), 2 * (q2 * q3 + q0 * q1), a22]])
 
     def for_sample(self, q_body_from_j2000: ArrayLike | None) -> FieldMeasurementModel:
         """A copy bound to this sample's attitude (scalar, attitude-free model: ``self``)."""

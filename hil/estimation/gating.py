@@ -227,7 +227,7 @@ class StepDetector:
     def __init__(self, config: StepConfig) -> None:
         self.config = config
         self.armed = True
-        self._z: list[FloatArray] = []
+        self._z: list[list[float]] = []  # the window, oldest first: plain floats (a few µs per sample)
         self._hold = 0
 
     @property
@@ -239,7 +239,7 @@ class StepDetector:
         """T = max over components of |Σ z| / √N over the current window (0 when empty)."""
         if not self._z:
             return 0.0
-        return float(np.max(np.abs(np.sum(self._z, axis=0)))) / math.sqrt(len(self._z))
+        return max(abs(sum(col)) for col in zip(*self._z, strict=True)) / math.sqrt(len(self._z))
 
     def observe(self, z: FloatArray) -> bool:
         """Add one accepted-by-the-gate sample's whitened innovation ``z`` (m,); True = reject it."""
@@ -248,7 +248,7 @@ class StepDetector:
             self._z.clear()
             self._hold = 0
             return False
-        self._z.append(np.array(z, dtype=np.float64).reshape(-1))
+        self._z.append(np.asarray(z, dtype=np.float64).reshape(-1).tolist())
         if len(self._z) > cfg.window:
             del self._z[0]
         t = self.statistic()
@@ -266,10 +266,10 @@ class StepDetector:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-safe state: ``{"z": [[...], ...], "hold": int}`` (floats round-trip exactly)."""
-        return {"z": [z.tolist() for z in self._z], "hold": self._hold}
+        return {"z": [list(z) for z in self._z], "hold": self._hold}
 
     def load(self, d: dict[str, Any] | None) -> None:
         """Restore :meth:`to_dict` output (None: empty window, not holding)."""
         d = d or {}
-        self._z = [np.asarray(z, dtype=np.float64).reshape(-1) for z in d.get("z", [])]
+        self._z = [np.asarray(z, dtype=np.float64).reshape(-1).tolist() for z in d.get("z", [])]
         self._hold = int(d.get("hold", 0))
