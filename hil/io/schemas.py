@@ -25,10 +25,10 @@ from __future__ import annotations
 
 import base64
 import datetime as _dt
-import json
 import math
 from typing import Any
 
+import msgspec
 import numpy as np
 from numpy.typing import ArrayLike
 
@@ -197,11 +197,8 @@ def _f(x: float | None) -> float | None:
 
 
 def _nums(a: ArrayLike) -> list[Any]:
-    """A flat list of floats (row-major), non-finite → None."""
-    arr = np.asarray(a, dtype=np.float64).ravel()
-    out: list[Any] = arr.tolist()
-    if not np.isfinite(arr).all():
-        out = [x if math.isfinite(x) else None for x in out]
+    """A flat list of floats (row-major); a non-finite one is written as ``null`` by :func:`encode_json`."""
+    out: list[Any] = np.asarray(a, dtype=np.float64).ravel().tolist()
     return out
 
 
@@ -217,16 +214,21 @@ def _clean(obj: Any) -> Any:
     return obj
 
 
-#: One encoder for every message (``json.dumps`` with non-default options builds a new one per call).
-_ENCODER = json.JSONEncoder(allow_nan=False, separators=(",", ":"), ensure_ascii=False)
+def _enc_hook(obj: Any) -> Any:
+    """What msgspec does not encode natively: numpy scalars and arrays (as their Python values)."""
+    if isinstance(obj, (np.generic, np.ndarray)):
+        return obj.tolist()
+    raise TypeError(f"cannot encode {type(obj).__name__} as JSON")
+
+
+#: One kept encoder for every message: msgspec's (compact UTF-8; floats in their shortest round-trip
+#: form; NaN and ±inf as ``null``, as JSON has no NaN), several times faster than the standard library's.
+_ENCODER = msgspec.json.Encoder(enc_hook=_enc_hook)
 
 
 def encode_json(msg: dict[str, Any]) -> bytes:
-    """Compact UTF-8 JSON; any NaN/inf that slipped through becomes ``null`` (JSON has no NaN)."""
-    try:
-        return _ENCODER.encode(msg).encode()
-    except (ValueError, TypeError):
-        return _ENCODER.encode(_clean(msg)).encode()
+    """Compact UTF-8 JSON bytes of a message; any NaN/inf that slipped through becomes ``null``."""
+    return _ENCODER.encode(msg)
 
 
 def _status_flags(status: int) -> list[str]:

@@ -1,0 +1,32 @@
+"""The MCAP JSON encoder (hil.io.schemas.encode_json): same JSON values as the standard library's,
+non-finite numbers as null, numpy scalars and arrays accepted, compact UTF-8."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from hil.io.schemas import encode_json
+
+
+def test_values_round_trip_like_the_standard_library() -> None:
+    rng = np.random.default_rng(3)
+    floats = (rng.standard_normal(200) * 10.0 ** rng.integers(-300, 300, 200)).tolist()
+    msg = {"timestamp": {"sec": 1, "nsec": 999_999_999}, "x": floats, "label": "σ_pos≥3km", "ok": True,
+           "none": None, "n": 17, "nested": [{"a": -0.0}, [1e-5, 5e-324, 1.7976931348623157e308]]}
+    out = encode_json(msg)
+    assert isinstance(out, bytes) and b", " not in out and b": " not in out  # compact separators
+    assert json.loads(out) == json.loads(json.dumps(msg))  # every float back bit for bit
+    assert "σ_pos≥3km".encode() in out  # UTF-8, not \\u escapes
+
+
+def test_non_finite_numbers_and_numpy_values() -> None:
+    msg = {"nis": math.nan, "v": [1.0, math.inf, -math.inf], "f": np.float64(2.5), "i": np.int64(7),
+           "a": np.array([[1.0, math.nan], [3.0, 4.0]])}
+    assert json.loads(encode_json(msg)) == {"nis": None, "v": [1.0, None, None], "f": 2.5, "i": 7,
+                                            "a": [[1.0, None], [3.0, 4.0]]}
+    with pytest.raises(TypeError):
+        encode_json({"x": object()})
