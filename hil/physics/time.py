@@ -188,6 +188,11 @@ def _read_finals2000a(text: str) -> tuple[FloatArray, FloatArray, FloatArray, Fl
     return (np.array(mjd), np.array(xp), np.array(yp), np.array(dut))
 
 
+#: The parsed ``astropy-iers-data`` columns (MJD, UT1−UTC, xp, yp), read-only, by
+#: ``extend_with_bulletin_a``: the text files are parsed once per process (~1 s), not per filter.
+_IERS_COLUMNS: dict[bool, tuple[FloatArray, ...]] = {}
+
+
 class IERSEOP:
     """Tabulated IERS Earth-orientation values, linearly interpolated in UTC MJD.
 
@@ -220,15 +225,20 @@ class IERSEOP:
         With ``extend_with_bulletin_a`` the Bulletin A rows of ``finals2000A.all`` after the
         last C04 day (rapid values and predictions) are appended.  No network access.
         """
-        mjd, xp, yp, dut = _read_eopc04(_iers_data_file("eopc04.1962-now").read_text())
-        if extend_with_bulletin_a:
-            ma, xa, ya, da = _read_finals2000a(_iers_data_file("finals2000A.all").read_text())
-            later = ma > mjd[-1]
-            mjd = np.concatenate([mjd, ma[later]])
-            xp = np.concatenate([xp, xa[later]])
-            yp = np.concatenate([yp, ya[later]])
-            dut = np.concatenate([dut, da[later]])
-        return cls(mjd, dut, xp, yp)
+        key = bool(extend_with_bulletin_a)
+        cols = _IERS_COLUMNS.get(key)
+        if cols is None:
+            mjd, xp, yp, dut = _read_eopc04(_iers_data_file("eopc04.1962-now").read_text())
+            if extend_with_bulletin_a:
+                ma, xa, ya, da = _read_finals2000a(_iers_data_file("finals2000A.all").read_text())
+                later = ma > mjd[-1]
+                mjd = np.concatenate([mjd, ma[later]])
+                xp = np.concatenate([xp, xa[later]])
+                yp = np.concatenate([yp, ya[later]])
+                dut = np.concatenate([dut, da[later]])
+            cols = tuple(_readonly(a) for a in (mjd, dut, xp, yp))
+            _IERS_COLUMNS[key] = cols
+        return cls(*cols)
 
     @property
     def mjd_range(self) -> tuple[float, float]:
