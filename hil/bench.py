@@ -69,7 +69,8 @@ What is measured (all on the shipped recording ``recordings/magsat-1980-02-02``,
   tag; so it includes the UDP hop, decoding, the filter step, the MCAP/Rerun records written before
   the zenoh sink and zenoh's delivery.  p50 and p99 over the step's samples.
 
-``--quick`` (for ``tests/test_bench_smoke.py``): fewer samples and one pass, a 2 h arc for
+``--quick`` (for ``tests/test_bench_smoke.py``): fewer samples and one pass (8 for FilterPy with
+the numpy models), a 2 h arc for
 ``hil estimate`` (``estimate_48h_12s_s`` then *extrapolated* ×14,400/N and flagged in ``notes``), one
 short service step used for both throughput and latency.  ``--json`` prints one object with at least
 :data:`BENCH_KEYS` plus ``machine`` and per-part details.  Timings are never asserted by tests.
@@ -685,7 +686,8 @@ def run_bench(rec_dir: str | Path | None = None, *, quick: bool = False, service
     w0 = time.perf_counter()
     try:
         say("filter cost per update (UKF, EKF, FilterPy) ...")
-        result.update(filter_costs(d, n_samples or (120 if quick else 300), repeats or (1 if quick else 3)))
+        result.update(filter_costs(d, n_samples or (120 if quick else 300), repeats or (1 if quick else 3),
+                                   numpy_samples=8 if quick else 40))
         say("hil estimate ...")
         result.update(estimate_timing(d, work / "estimate", quick=quick))
         if quick:

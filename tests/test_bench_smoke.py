@@ -44,6 +44,9 @@ def test_bench_quick_json(capsys: pytest.CaptureFixture[str]) -> None:
     if service_missing:
         assert any("service" in n for n in r["notes"]), r["notes"]
     assert r["filterpy_agreement_m"] < 1.0
+    # the pure-numpy FilterPy models are the same models, the reference filters the same filters
+    assert r["filterpy_numpy_agreement_m"] < 1.0 and r["reference_agreement_m"] < 1.0
+    assert r["filterpy_numpy_ukf_update_us"] > 0 and r["ukf_update_reference_us"] > 0
     assert r["ukf_over_ekf"] == pytest.approx(r["ukf_update_us"] / r["ekf_update_us"])
     assert r["speedup_vs_filterpy"] == pytest.approx(r["filterpy_ukf_update_us"] / r["ukf_update_us"])
     table = format_table(r)
