@@ -50,7 +50,6 @@ of a vector with isotropic per-axis noise σ has, to first order, noise σ as we
 
 from __future__ import annotations
 
-import copy
 import math
 
 import numpy as np
@@ -248,10 +247,10 @@ class FieldMeasurementModel:
     def _attitude(q: ArrayLike) -> FloatArray:
         """:func:`~hil.physics.attitude.quat_to_matrix` of one quaternion, in scalar arithmetic (the same
         operations in the same order, so the same bits, without the array overhead: once per sample)."""
-        qa = np.asarray(q, dtype=np.float64).reshape(-1)
-        if qa.shape != (4,):
+        qa = q if type(q) is np.ndarray and q.dtype == np.float64 else np.asarray(q, dtype=np.float64)
+        if qa.size != 4:
             raise EstimationError(f"attitude quaternion must be 4 finite numbers, not all zero; got {q!r}")
-        q0, q1, q2, q3 = qa.tolist()
+        q0, q1, q2, q3 = qa.reshape(-1).tolist()
         s = q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3
         if not (math.isfinite(s) and s > 0.0):
             raise EstimationError(f"attitude quaternion must be 4 finite numbers, not all zero; got {q!r}")
@@ -260,15 +259,16 @@ class FieldMeasurementModel:
         a00 = q0 * q0 + q1 * q1 - q2 * q2 - q3 * q3
         a11 = q0 * q0 - q1 * q1 + q2 * q2 - q3 * q3
         a22 = q0 * q0 - q1 * q1 - q2 * q2 + q3 * q3
-        return np.array([[a00, 2 * (q1 * q2 - q0 * q3), 2 * (q1 * q3 + q0 * q2)],
-                         [2 * (q1 * q2 + q0 * q3), a11, 2 * (q2 * q3 - q0 * q1)],
-                         [2 * (q1 * q3 - q0 * q2), 2 * (q2 * q3 + q0 * q1), a22]])
+        return np.array((a00, 2 * (q1 * q2 - q0 * q3), 2 * (q1 * q3 + q0 * q2),
+                         2 * (q1 * q2 + q0 * q3), a11, 2 * (q2 * q3 - q0 * q1),
+                         2 * (q1 * q3 - q0 * q2), 2 * (q2 * q3 + q0 * q1), a22)).reshape(3, 3)
 
     def for_sample(self, q_body_from_j2000: ArrayLike | None) -> FieldMeasurementModel:
         """A copy bound to this sample's attitude (scalar, attitude-free model: ``self``)."""
         if not self._uses_attitude:
             return self
-        bound = copy.copy(self)
+        bound = object.__new__(type(self))  # a shallow copy (copy.copy's result, at a third of its cost)
+        bound.__dict__.update(self.__dict__)
         bound._A = None if q_body_from_j2000 is None else self._attitude(q_body_from_j2000)
         return bound
 
