@@ -216,3 +216,16 @@ def test_smoother_on_the_compiled_history_matches_the_reference(scenario: Scenar
     sig = np.sqrt(np.einsum("kii->ki", ref.P))
     assert float((np.abs(cmp_.x - ref.x) / (np.abs(ref.x) + sig)).max()) <= TOL
     assert float((np.abs(cmp_.P - ref.P) / (sig[:, :, None] * sig[:, None, :])).max()) <= TOL
+
+
+@pytest.mark.parametrize("kind", ["ukf", "ekf"])
+def test_vector_measurement_matches_reference(scenario: Scenario, kind: str) -> None:
+    """The vector model (m = 3, body frame, three biases, ring current) through both implementations."""
+    f = replace(scenario.filter, type=kind, measurement="vector", estimate_bias="xyz", acquisition=False,
+                initial_position_error_km=(1.0, -1.0, 1.0), initial_velocity_error_m_s=(1.0, 1.0, -1.0),
+                sigma_position_km=10.0, sigma_velocity_m_s=10.0)
+    sc = replace(scenario, filter=f)
+    ref, _ = _run(sc, "reference", 60)
+    cmp_, f_cmp = _run(sc, "compiled", 60)
+    assert f_cmp.measurement.m == 3
+    _assert_agree(cmp_, ref)
