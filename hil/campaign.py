@@ -56,11 +56,14 @@ def _note(label: str, text: str) -> None:
 
 def run_campaign(fn: Callable[[T], R], items: Sequence[T], *, jobs: int | None = None,
                  scheduler: str | None = None, label: str = "campaign",
-                 describe: Callable[[int, R], str] | None = None) -> list[R]:
+                 describe: Callable[[int, R], str] | None = None,
+                 on_result: Callable[[int, R], None] | None = None) -> list[R | None]:
     """Run ``fn`` over ``items`` (module docstring); returns the results in item order.
 
     ``jobs``: worker processes of the local cluster (default: the machine's cores); ``scheduler``: the
-    address of a running dask scheduler instead.  ``describe(index, result)`` adds to each progress line.
+    address of a running dask scheduler instead.  ``describe(index, result)`` adds to each progress line;
+    ``on_result(index, result)`` is called as each job finishes (e.g. to save it).  On Ctrl-C the jobs
+    still running are cancelled and the results so far are returned (``None`` for the others).
     """
     n = len(items)
     if jobs is not None and jobs < 1:
@@ -71,15 +74,20 @@ def run_campaign(fn: Callable[[T], R], items: Sequence[T], *, jobs: int | None =
     out: list[Any] = [None] * n
 
     def progress(k: int, i: int) -> None:
+        if on_result is not None:
+            on_result(i, out[i])
         el = time.perf_counter() - t0
         eta = el / k * (n - k)
         extra = f" — {describe(i, out[i])}" if describe is not None else ""
         _note(label, f"{k}/{n} done, {el / 60.0:.1f} min elapsed, ETA {eta / 60.0:.1f} min{extra}")
 
     if scheduler is None and (jobs == 1 or n <= 1):
-        for k, item in enumerate(items, 1):
-            out[k - 1] = fn(item)
-            progress(k, k - 1)
+        try:
+            for k, item in enumerate(items, 1):
+                out[k - 1] = fn(item)
+                progress(k, k - 1)
+        except KeyboardInterrupt:
+            _note(label, f"interrupted: {sum(r is not None for r in out)}/{n} jobs done")
         return out
     from distributed import Client, LocalCluster, as_completed
 
@@ -100,10 +108,14 @@ def run_campaign(fn: Callable[[T], R], items: Sequence[T], *, jobs: int | None =
     try:
         futures = client.map(fn, list(items), pure=False)
         index = {f.key: i for i, f in enumerate(futures)}
-        for k, fut in enumerate(as_completed(futures), 1):
-            i = index[fut.key]
-            out[i] = fut.result()
-            progress(k, i)
+        try:
+            for k, fut in enumerate(as_completed(futures), 1):
+                i = index[fut.key]
+                out[i] = fut.result()
+                progress(k, i)
+        except KeyboardInterrupt:
+            client.cancel(futures)
+            _note(label, f"interrupted: {sum(r is not None for r in out)}/{n} jobs done")
     finally:
         client.close()
         if cluster is not None:

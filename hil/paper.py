@@ -1462,15 +1462,15 @@ def run(args: argparse.Namespace) -> int:
           f"work {work}")
     t0 = time.perf_counter()
     commit = _git_commit()
-    results: list[dict[str, Any]] = []
     from hil.campaign import run_campaign
 
     def describe(i: int, r: dict[str, Any]) -> str:
         failed = f" FAILED {r['error']}" if r.get("error") else ""
         return f"recording {r.get('key')} seed {r.get('seed')}{failed}"
 
-    results = run_campaign(run_job, jobs, jobs=args.jobs, scheduler=args.scheduler, label="hil paper",
-                           describe=describe)
+    done = run_campaign(run_job, jobs, jobs=args.jobs, scheduler=args.scheduler, label="hil paper",
+                        describe=describe)
+    results = [r for r in done if r is not None]
     wall = time.perf_counter() - t0
     raw = {"tables": list(args.tables), "rows": args.rows, "seeds": list(args.seeds),
            "regimes": list(regimes), "quick": bool(args.quick), "wall_s": wall,

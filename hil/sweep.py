@@ -15,11 +15,12 @@ derived default (:mod:`hil.estimation.tuning`).
 
 Each run (a dask job, :mod:`hil.campaign`) makes its recording with ``firmware-sim generate`` (a
 subprocess: ``hil`` never imports the truth models), runs the service's pipeline over it, and runs the
-*information bound*: the same recording through the same filter with the same P₀ but started at the true
-initial state, with no process noise, gate, acquisition or lock monitor.  Its covariance is then the prior
-plus the Fisher information of every sample along the true trajectory: the Bayesian Cramér–Rao bound of
-the run, were the dynamics the filter's own (no estimator that uses only these samples beats it on
-average).
+*information bound*: the same recording through an EKF with the same P₀, started at the true initial state,
+with no process noise, gate, acquisition or lock monitor.  Its covariance recursion is then the prior plus
+the Fisher information of every sample, with the measurement and dynamics linearised along (a km of) the
+true trajectory: the Bayesian Cramér–Rao bound of the run, were the dynamics the filter's own.  (An UKF
+with a prior of hundreds of km would spread its sigma points far outside the linear region and overstate
+it.)
 
 Per run (``DIR/sweep.json`` ``runs``): the orbit and initial error; ``converged`` (RSS below 5 km for
 good by 12 h: ``good_from_h`` ≤ 12); over the window (20–48 h of a 48 h arc; the same fractions of a
@@ -29,6 +30,8 @@ shorter one) ``rss_mean_km``, ``rss_max_km``, ``bound_sigma_km`` (the bound run'
 of the robust-defaults work (all converge; per-axis coverage ≥ 0.9 in ≥ 95 % of runs; median of
 ``rss_mean_km / bound_sigma_km`` ≤ 1.3 and none above 3), and inclinations below 20° apart.
 ``DIR/sweep.md`` is the table, ``DIR/sweep.png`` the figure (error against bound; coverage).
+``DIR/runs.jsonl`` gets each run as it finishes; Ctrl-C stops the sweep and writes the three files for the
+runs done so far.
 """
 
 from __future__ import annotations
@@ -258,7 +261,7 @@ def run_one(job: dict[str, Any]) -> dict[str, Any]:
         entry["estimate_wall_s"] = time.perf_counter() - t1
         d = scenario.to_dict()
         prior = resolve_filter_spec(scenario)
-        d["filter"].update({"process_noise_acc_m_s2": 0.0, "process_noise_bstar": 0.0,
+        d["filter"].update({"type": "ekf", "process_noise_acc_m_s2": 0.0, "process_noise_bstar": 0.0,
                             "process_noise_bias_nT": 0.0, "gate_nis": math.inf, "lock_monitor": False,
                             "acquisition": False, "initial_position_error_km": [0.0, 0.0, 0.0],
                             "initial_velocity_error_m_s": [0.0, 0.0, 0.0],
@@ -350,7 +353,11 @@ def _f(x: Any, spec: str = ".2f") -> str:
 
 def render_markdown(res: dict[str, Any]) -> str:
     """``sweep.md``: the summary per regime, then one line per run."""
-    lines = [f"# hil sweep: {res['n_runs']} orbits, seed {res['seed']}, {res['duration_h']:g} h",
+    planned = res.get("n_planned", res["n_runs"])
+    what = f"{res['n_runs']} orbits"
+    if planned != res["n_runs"]:
+        what += f" of {planned} planned (interrupted)"
+    lines = [f"# hil sweep: {what}, seed {res['seed']}, {res['duration_h']:g} h",
              "", f"Command: `{res['command']}`; wall {res['wall_s'] / 60.0:.1f} min on {res['where']}.", "",
              "| regime | runs | converged (≤ 12 h) | per-axis 3σ coverage ≥ 90 % | median avg/bound "
              "| max avg/bound | > 3 | median avg RSS km | losses |",
@@ -483,22 +490,33 @@ def run(args: argparse.Namespace) -> int:
                 f"cov {'/'.join(_f(100 * c, '.0f') for c in r['coverage'])} %, "
                 f"{'converged' if r['converged'] else 'NOT converged'} ({r['wall_s']:.0f} s)")
 
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    partial = out / "runs.jsonl"  # one line per finished run, as it finishes
+    partial.write_text("", encoding="utf-8")
+
+    def save(i: int, r: dict[str, Any]) -> None:
+        with open(partial, "a", encoding="utf-8") as fh:
+            fh.write(json.dumps(_clean(r), allow_nan=False, default=str) + "\n")
+
     t0 = time.perf_counter()
     try:
-        runs = run_campaign(run_one, jobs, jobs=args.jobs, scheduler=args.scheduler, label="hil sweep",
-                            describe=describe)
+        done = run_campaign(run_one, jobs, jobs=args.jobs, scheduler=args.scheduler, label="hil sweep",
+                            describe=describe, on_result=save)
     finally:
         if work_tmp is not None:
             shutil.rmtree(work_tmp, ignore_errors=True)
+    runs = [r for r in done if r is not None]
+    if not runs:
+        raise DataError("hil sweep: no run finished")
     wall = time.perf_counter() - t0
     where = (f"scheduler {args.scheduler}" if args.scheduler
              else f"a local cluster ({args.jobs or 'all'} workers)")
     cmd = " ".join(["hil", "sweep", *sys.argv[2:]]) if len(sys.argv) > 2 else "hil sweep"
-    res = {"format": FORMAT, "seed": args.seed, "n_runs": args.runs, "regimes": list(regimes),
+    res = {"format": FORMAT, "seed": args.seed, "n_runs": len(runs), "n_planned": len(jobs),
+           "regimes": list(regimes),
            "duration_h": args.duration_h, "wall_s": wall, "where": where, "command": cmd,
            "summary": summarize(runs), "runs": runs}
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     res = _clean(res)
     (out / "sweep.json").write_text(json.dumps(res, indent=1, allow_nan=False, default=str) + "\n",
                                     encoding="utf-8")

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -75,8 +76,14 @@ def test_row_table_covers_every_spec6_row_with_its_numbers() -> None:
     assert _row("table4-bias50-noest").ref == "table4-bias50-est"
 
 
+#: The keys a Table 2–4 file's [filter] may set: the model, the initial error and the noise (the tuning is
+#: derived, hil.estimation.tuning).
+MINIMAL_FILTER_KEYS = {"type", "dynamics", "field_model", "estimate_bias", "initial_position_error_km",
+                       "initial_velocity_error_m_s", "measurement_noise_nT"}
+
+
 def _common(sc: Scenario, *, dt_s: float = 30.0, noise: float = 20.0, L: int = 11,
-            kappa: float | str = 0.0) -> None:
+            minimal: bool = True) -> None:
     f = sc.filter
     assert sc.epoch_utc == "2000-01-01T12:00:00Z" and sc.duration_h == 48.0
     assert sc.sample_interval_s == dt_s
@@ -84,14 +91,18 @@ def _common(sc: Scenario, *, dt_s: float = 30.0, noise: float = 20.0, L: int = 1
     assert (sc.spacecraft.cd, sc.spacecraft.area_to_mass_m2_kg, sc.spacecraft.cr) == (2.0, 0.02, 1.0)
     assert sc.sensor.noise_nT == noise and f.measurement_noise_nT == noise
     assert f.dynamics == "E" and f.L == L
-    assert (f.alpha, f.beta, f.kappa) == (1.0, 2.0, kappa)  # Tables 2–4: 0 (headers); Table 5: the paper's
     assert sc.orbit.eccentricity_value == 0.0
     assert (sc.orbit.raan_deg, sc.orbit.arg_perigee_deg, sc.orbit.true_anomaly_deg) == (0.0, 0.0, 0.0)
     assert f.initial_velocity_error_m_s == (0.0, 0.0, 0.0)
-    assert f.process_noise_bstar == 1e-5 and f.sigma_bstar == 0.001
-    assert math.isinf(f.gate_nis)  # the paper's filter: no gate
-    # no acquisition mode, except Table 3 (underweighting from its 300 km start; see the headers)
-    assert f.acquisition == (sc.name.startswith("table3-"))
+    if minimal:  # Tables 2–4: no tuning key at all; the derived preset fills them
+        written = tomllib.loads((ROOT / "scenarios" / "paper" / f"{sc.name}.toml").read_text())["filter"]
+        assert set(written) <= MINIMAL_FILTER_KEYS, (sc.name, set(written) - MINIMAL_FILTER_KEYS)
+        assert f.tuning == "derived"
+    else:  # Table 5: the paper's own tuning, every key literal
+        assert f.tuning == "paper" and (f.alpha, f.beta, f.kappa) == (1.0, 2.0, "3-L")
+        assert f.process_noise_bstar == 1e-5 and f.sigma_bstar == 0.001
+        assert math.isinf(f.gate_nis)  # the paper's filter: no gate
+        assert not f.acquisition_on and not f.lock_monitor_on
 
 
 def _literal(rid: str) -> Scenario:
@@ -103,8 +114,8 @@ def _literal(rid: str) -> Scenario:
 def test_table2_scenarios_match_the_paper() -> None:
     """§III.A: 98.3°, 30 s, 20 nT, 300 km per axis, P0 (30 km)², (30 m/s)², (0.001)²; σ_w 1e-5.
 
-    The files depart from the paper in P0 (100 km / 100 m/s, the paper's Table 3 value) and σ_w (the RMS of
-    the unmodelled gravity, tests/test_paper_tuning.py); the row's ``literal`` overrides put the paper's back.
+    The files set no tuning (the derived preset fills it); the row's ``literal`` overrides put the paper's
+    back under the paper preset.
     """
     for alt in (400, 600, 800, 1000, 1500):
         sc = _sc(f"table2-{alt}km")
@@ -112,9 +123,9 @@ def test_table2_scenarios_match_the_paper() -> None:
         assert sc.orbit.perigee_altitude_km == alt and sc.orbit.inclination_deg == 98.3
         f = sc.filter
         assert f.initial_position_error_km == (300.0, 300.0, 300.0)
-        assert (f.sigma_position_km, f.sigma_velocity_m_s) == (100.0, 100.0)
         assert f.estimate_bias == "none"
         lf = _literal(f"table2-{alt}km").filter
+        assert lf.tuning == "paper"
         assert (lf.sigma_position_km, lf.sigma_velocity_m_s, lf.process_noise_acc_m_s2) == (30.0, 30.0, 1e-5)
         assert lf.kappa == "3-L" and lf.initial_position_error_km == f.initial_position_error_km
 
@@ -127,10 +138,8 @@ def test_table3_scenarios_match_the_paper() -> None:
         assert sc.orbit.perigee_altitude_km == 400.0 and sc.orbit.inclination_deg == inc
         f = sc.filter
         assert f.initial_position_error_km == (300.0, 300.0, 300.0)
-        assert (f.sigma_position_km, f.sigma_velocity_m_s) == (100.0, 100.0)
-        assert f.acquisition and f.acquisition_underweight == 2.0  # not the paper's: see the header
         lf = _literal(f"table3-i{inc}").filter
-        assert (lf.sigma_position_km, lf.sigma_velocity_m_s) == (100.0, 100.0)
+        assert lf.tuning == "paper" and (lf.sigma_position_km, lf.sigma_velocity_m_s) == (100.0, 100.0)
         assert lf.process_noise_acc_m_s2 == 1e-5 and lf.kappa == "3-L" and not lf.acquisition
 
 
@@ -151,8 +160,8 @@ def test_table4_scenarios_match_the_paper() -> None:
         assert sc.orbit.perigee_altitude_km == 600.0 and sc.orbit.inclination_deg == 98.3
         f = sc.filter
         assert f.initial_position_error_km == (100.0, 100.0, 100.0)
-        assert (f.sigma_position_km, f.sigma_velocity_m_s) == (100.0, 100.0)
         lf = _literal(rid).filter
+        assert lf.tuning == "paper"
         assert (lf.sigma_position_km, lf.sigma_velocity_m_s, lf.process_noise_acc_m_s2) == (30.0, 30.0, 1e-5)
         assert lf.kappa == "3-L"
 
@@ -163,7 +172,7 @@ def test_table5_scenarios_match_the_paper() -> None:
         for tag, dt, inc in (("10s", 10.0, 98.3), ("20s", 20.0, 98.3), ("40s", 40.0, 98.3),
                              ("40s-equatorial", 40.0, 0.0)):
             sc = _sc(f"table5-{ft}-{tag}")
-            _common(sc, dt_s=dt, kappa="3-L")  # Table 5: the paper's tuning unchanged
+            _common(sc, dt_s=dt, minimal=False)  # Table 5: the paper's tuning unchanged
             f = sc.filter
             assert f.type == ft == _row(f"table5-{ft}-{tag}").filter_type
             assert sc.orbit.perigee_altitude_km == 600.0 and sc.orbit.inclination_deg == inc
@@ -212,9 +221,9 @@ def test_literal_tuning_runs_ride_on_the_row_recording() -> None:
         assert (a.filter.sigma_position_km, a.filter.process_noise_acc_m_s2) == (30.0, 1e-5)
         da, db = a.to_dict()["filter"], b.to_dict()["filter"]
         changed = {k for k in da.keys() | db.keys() if da.get(k) != db.get(k)}
-        # the row's σ_w is per RSW axis (its isotropic key left at the default); the paper's is isotropic
-        assert b.filter.process_noise_acc_rsw_m_s2 is not None and a.filter.process_noise_acc_rsw_m_s2 is None
-        assert changed == {"sigma_position_km", "sigma_velocity_m_s", "process_noise_acc_rsw_m_s2",
+        # the row leaves the tuning to the derived preset; the literal run names the paper's
+        assert b.filter.tuning == "derived" and a.filter.tuning == "paper"
+        assert changed == {"tuning", "sigma_position_km", "sigma_velocity_m_s", "process_noise_acc_m_s2",
                            "kappa"}
     jobs = paper.plan_jobs([row], [1], ["paper"], "/nonexistent", fig_cases=False, smoother=False,
                            literal=False, bound=False)
@@ -224,7 +233,8 @@ def test_literal_tuning_runs_ride_on_the_row_recording() -> None:
 
 def test_bound_runs_drop_only_the_process_noise() -> None:
     """Judged UKF rows of Tables 2–5 get one information-bound run per seed (paper regime) on the row's own
-    recording, with every process-noise key zeroed and nothing else changed; other rows get none."""
+    recording, with every process-noise key zeroed, no gate or lock monitor, and nothing else changed; other
+    rows get none."""
     row = _row("table4-noise100")
     jobs = paper.plan_jobs([row], [1, 2], ["paper", "realistic"], "/nonexistent", fig_cases=False,
                            smoother=False, literal=False)
@@ -237,8 +247,10 @@ def test_bound_runs_drop_only_the_process_noise() -> None:
         assert recording_key(a) == recording_key(b)
         da, db = a.to_dict()["filter"], b.to_dict()["filter"]
         rsw = {"process_noise_acc_rsw_m_s2"} if b.filter.process_noise_acc_rsw_m_s2 is not None else set()
+        # no process noise; and no gate or lock monitor, which would act on the smug bound filter
         assert {k for k in da.keys() | db.keys() if da.get(k) != db.get(k)} == {
-            "process_noise_acc_m_s2", "process_noise_bstar", "process_noise_bias_nT"} | rsw
+            "process_noise_acc_m_s2", "process_noise_bstar", "process_noise_bias_nT", "gate_nis",
+            "lock_monitor"} | rsw
         assert a.filter.process_noise_acc_m_s2 == a.filter.process_noise_bstar == 0.0
         assert a.filter.process_noise_acc_rsw_m_s2 is None
     assert {r.id for r in paper.ROWS if paper.has_bound(r)} == {
@@ -365,7 +377,8 @@ def test_decimate_recording_keeps_every_kth_sample_with_consecutive_counters(tmp
 
 def test_literal_overrides_render_numbers_and_strings() -> None:
     ov = dict(_row("table3-i0").literal)
-    assert paper.format_overrides(ov) == ("process_noise_acc_m_s2 1e-05, process_noise_acc_rsw_m_s2 unset, "
+    assert paper.format_overrides(ov) == ("tuning paper, sigma_position_km 100, sigma_velocity_m_s 100, "
+                                          "process_noise_acc_m_s2 1e-05, process_noise_acc_rsw_m_s2 unset, "
                                           "kappa 3-L, acquisition False")
     assert paper.format_overrides({"acquisition": True, "n": 3}) == "acquisition True, n 3"
 

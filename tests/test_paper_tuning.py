@@ -25,10 +25,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hil.estimation.tuning import resolve_filter_spec
 from hil.physics.constants import OMEGA_EARTH_RAD_S, WGS84_A_M
 from hil.physics.gravity import acceleration_itrf_m_s2, load_gravity_field
 from hil.physics.orbits import rsw_matrix
-from hil.estimation.tuning import resolve_filter_spec
 from hil.scenario import load_scenario
 
 SCEN = Path(__file__).resolve().parents[1] / "scenarios" / "paper"
@@ -89,9 +89,8 @@ def test_derived_process_noise_is_the_rms_of_the_gravity_the_truth_has_and_the_f
     assert rsw[2] == pytest.approx(want, rel=0.05), (rid, want)
     assert rsw[0] == pytest.approx(2.0 * want, rel=0.05), (rid, want)
     along = revolution_mean_along_track_rms_m_s2(sc.orbit.perigee_altitude_km, sc.orbit.inclination_deg)
-    # 15 revolutions (derived: 1 day) against 45 (here: 3 days): the RMS of N revolution means carries
-    # ≈ 1/√(2N) ≈ 18 % sampling error; JGM3 against EGM96 a few % more
-    assert rsw[1] == pytest.approx(along, rel=0.25), (rid, along)
+    # the same 3 days at 30 s on both sides: JGM3's dropped terms against EGM96's, a few %
+    assert rsw[1] == pytest.approx(along, rel=0.08), (rid, along)
     assert rsw[1] < rsw[2] / 10.0
 
 

@@ -128,7 +128,7 @@ def test_process_model_is_an_exact_gauss_markov_step() -> None:
     x1e, Phi, Gamma = proc.propagate_with_stm(x0, 0.0, dt)
     assert x1e[lay.external][0] == pytest.approx(x1[lay.external][0], rel=1e-14)
     i, j = lay.external_start, lay.w_external.start
-    Q = proc.process_noise_cov(0.0, dt)
+    Q = proc.process_noise_cov(0.0, dt, x0)  # the derived noise is per RSW axis: it needs the mean state
     var = Phi[i, i] ** 2 * 20.0**2 + Gamma[i, j] ** 2 * Q[j, j]
     assert var == pytest.approx(20.0**2, rel=1e-12)
 

@@ -40,6 +40,7 @@ perigee_altitude_km = 600.0
 inclination_deg = 98.3
 [filter]
 initial_position_error_km = [30.0, 30.0, 30.0]
+acquisition = false                      # start tracking: the gate then acts on the injected faults
 """
 N_SAMPLES = 451
 N_FRAMES = 5 * N_SAMPLES

@@ -200,6 +200,6 @@ def test_pipeline_disarms_the_detector_while_acquiring() -> None:
     sc = parse_scenario(_SCEN.format(extra="step_window = 10\nacquisition = true"))
     p = Pipeline(build_filter(sc), sc)
     assert p.acquiring and p.filter.step_detector is not None and not p.filter.step_detector.armed
-    p.acquiring = False
+    p.modes.mode = "tracking"
     p._apply_mode()
     assert p.filter.step_detector.armed

@@ -140,3 +140,15 @@ def test_progress_lines_and_quiet(magsat: Scenario) -> None:
     buf2 = io.StringIO()
     propagate_truth(short, quiet=True, stream=buf2)
     assert buf2.getvalue() == ""
+
+
+def test_truth_rows_inside_a_leap_second_are_skipped(tmp_path: Path) -> None:
+    """1998-12-31T23:59:60Z exists in UTC but not in POSIX time: the row is left out, the rest is read."""
+    from hil.io.truth import TRUTH_CSV_HEADER, TruthTable
+
+    rows = [TRUTH_CSV_HEADER, "1998-12-31T23:59:30.000Z,7000000,0,0,0,7500,0",
+            "1998-12-31T23:59:60.000Z,7000000,7500,0,0,7500,0",
+            "1999-01-01T00:00:30.000Z,7000000,450000,0,0,7500,0"]
+    (tmp_path / "truth.csv").write_text("\n".join(rows) + "\n")
+    t = TruthTable.from_csv(tmp_path / "truth.csv")
+    assert len(t) == 2 and t.t_ms[1] - t.t_ms[0] == 60_000  # POSIX: the leap second does not count

@@ -91,8 +91,8 @@ def omitted_gravity_rms_m_s2(radius_m: float, degree: int, order: int, model: st
 
 @functools.lru_cache(maxsize=256)
 def revolution_mean_along_track_rms_m_s2(radius_m: float, inclination_deg: float, degree: int, order: int,
-                                         model: str = _FILTER_GRAVITY, days: float = 1.0,
-                                         dt_s: float = 60.0) -> float:
+                                         model: str = _FILTER_GRAVITY, days: float = 3.0,
+                                         dt_s: float = 30.0) -> float:
     """RMS over revolutions of the along-track component of the dropped gravity (``model`` minus its
     ``degree`` × ``order`` truncation), averaged over each revolution, m/s², on the circular orbit of
     ``radius_m`` and ``inclination_deg`` (node on the Greenwich meridian at t = 0, the Earth turning

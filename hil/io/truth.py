@@ -90,7 +90,10 @@ class TruthTable:
 
     @classmethod
     def from_csv(cls, path: str | Path) -> TruthTable:
-        """Read ``truth.csv``; a malformed file is a :class:`~hil.errors.DataError` naming the line."""
+        """Read ``truth.csv``; a malformed file is a :class:`~hil.errors.DataError` naming the line.
+
+        Rows inside a leap second (``…T23:59:60…Z``) are skipped: POSIX time, the time tags' scale, has
+        no such instant, so no state can be compared with them."""
         p = Path(path)
         try:
             lines = p.read_text(encoding="ascii").splitlines()
@@ -104,6 +107,8 @@ class TruthTable:
             if not ln.strip():
                 continue
             parts = ln.split(",")
+            if parts[0][17:19] == "60":  # a leap second (23:59:60): POSIX time has no such instant
+                continue
             try:
                 if len(parts) != 7:
                     raise ValueError(f"{len(parts)} columns, expected 7")
