@@ -25,7 +25,7 @@ from test_pipeline import (
 
 from hil.io.frames_source import iter_frames
 from hil.io.mcap_sink import McapSink, read_mcap, read_topics
-from hil.io.rerun_sink import ERROR_ENTITIES, TIMELINE, RerunSink
+from hil.io.rerun_sink import ERROR_ENTITIES, TIME_SERIES_VIEWS, TIMELINE, RerunSink
 from hil.io.schemas import SCHEMAS, TOPICS, iso_utc
 from hil.io.truth import TruthSink, TruthTable
 from hil.physics.orbits import to_rsw
@@ -211,4 +211,5 @@ def test_rrd_holds_the_error_tracks_and_a_blueprint(run_files: dict[str, Any]) -
         if "VisibleTimeRanges:ranges" in rb.schema.names:
             ranges += [r for row in rb.column("VisibleTimeRanges:ranges").to_pylist() for r in row]
     assert ranges and all(r["timeline"] == TIMELINE for r in ranges)
-    assert len(ranges) == 10  # nine time-series views and the 3D view, each over the whole arc
+    # every time-series view, and the two trajectories of each of the 3D, ground-track and map views
+    assert len(ranges) == len(TIME_SERIES_VIEWS) + 3 * 2
