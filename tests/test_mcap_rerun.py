@@ -86,7 +86,7 @@ def test_mcap_holds_every_topic_with_matching_counts(run_files: dict[str, Any]) 
         "/health": len(col.health),
     }
     assert got["/estimate/state"] == N - 2 and got["/mag/reject"] == 3
-    assert got == run_files["mcap"].counts
+    assert got == {k: v for k, v in run_files["mcap"].counts.items() if not k.startswith("/foxglove/")}
     # log times are mission time: the state of sample k at epoch + 10 k s
     st = res.topics["/estimate/state"]
     assert res.log_times["/estimate/state"][0] == round(EPOCH_UNIX * 1e9)

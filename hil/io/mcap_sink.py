@@ -2,7 +2,10 @@
 
 :class:`McapSink` writes every topic of :mod:`hil.io.schemas`; the log time (and publish time) of a
 message is its mission time in ns, so a replay in Foxglove runs on the spacecraft's clock and two
-runs over the same frames give the same timestamps.
+runs over the same frames give the same timestamps.  Beside them, Foxglove's well-known channels
+(:mod:`hil.io.foxglove_channels`: ``foxglove.LocationFix`` for the Map panel, ``foxglove.FrameTransforms``
+and ``foxglove.SceneUpdate`` for the 3D panel; protobuf, with the schemas foxglove-sdk publishes);
+``docs/foxglove-layout.json`` is a layout for them and the JSON topics.
 
 Crash safety: :meth:`McapSink.flush` closes the chunk in progress and flushes the file (the mcap
 writer's ``flush``); it runs every ``flush_every_messages`` messages and, checked at each message,
@@ -54,11 +57,12 @@ class McapSink(Sink):
     flush_every_messages, flush_interval_s: crash-safety cadence (module docstring).
     frames: record ``/can/frames`` (every raw frame; the largest topic).
     metadata: written as an MCAP metadata record ``magnav-hil`` (e.g. scenario name, paths).
+    foxglove: also write Foxglove's well-known channels (:mod:`hil.io.foxglove_channels`: Map and 3D).
     """
 
     def __init__(self, path: str | Path, *, chunk_size: int = 1 << 20, flush_every_messages: int = 5000,
                  flush_interval_s: float = 2.0, frames: bool = True,
-                 metadata: dict[str, str] | None = None) -> None:
+                 metadata: dict[str, str] | None = None, foxglove: bool = True) -> None:
         from mcap.writer import CompressionType, Writer
 
         self.path = Path(path)
@@ -75,6 +79,15 @@ class McapSink(Sink):
                                           data=json.dumps(schema, ensure_ascii=False).encode())
             self._channels[topic] = self._w.register_channel(topic=topic, message_encoding="json",
                                                              schema_id=sid)
+        self._fox = None
+        if foxglove:
+            from hil.io.foxglove_channels import FoxgloveChannels
+
+            self._fox = FoxgloveChannels(self._write_raw)
+            for topic, name, encoding, data in self._fox.schemas():
+                sid = self._w.register_schema(name=name, encoding=encoding, data=data)
+                self._channels[topic] = self._w.register_channel(topic=topic, message_encoding=encoding,
+                                                                 schema_id=sid)
         if metadata:
             self._w.add_metadata("magnav-hil", {str(k): str(v) for k, v in metadata.items()})
         self.flush_every_messages = int(flush_every_messages)
@@ -90,15 +103,19 @@ class McapSink(Sink):
     # --------------------------------------------------------------- writing
     def write(self, topic: str, log_time_ns: int, message: dict[str, Any]) -> None:
         """Add one message (already in its schema's form) to ``topic``."""
+        self._write_raw(topic, log_time_ns, S.encode_json(message))
+
+    def _write_raw(self, topic: str, log_time_ns: int, data: bytes) -> None:
+        """Add one encoded message to ``topic``."""
         if self._closed:
             return
         self._seq += 1
         try:
-            self._w.add_message(self._channels[topic], log_time=log_time_ns, data=S.encode_json(message),
+            self._w.add_message(self._channels[topic], log_time=log_time_ns, data=data,
                                 publish_time=log_time_ns, sequence=self._seq)
         except OSError as exc:
             raise TransportError(f"MCAP write to {self.path} failed: {exc}") from None
-        self.counts[topic] += 1
+        self.counts[topic] = self.counts.get(topic, 0) + 1
         self._since_flush += 1
         if self._since_flush >= self.flush_every_messages or \
                 time.monotonic() - self._t_flush >= self.flush_interval_s:
@@ -120,6 +137,8 @@ class McapSink(Sink):
         """Write the summary and footer (``finish``) and close the file.  Idempotent."""
         if self._closed:
             return
+        if self._fox is not None:
+            self._fox.finish()
         self._closed = True
         try:
             self._w.finish()
@@ -141,10 +160,16 @@ class McapSink(Sink):
         self.write("/estimate/residual", *S.residual_message(rec))
 
     def on_state(self, rec: StateRecord) -> None:
-        self.write("/estimate/state", *S.state_message(rec))
+        log_time, msg = S.state_message(rec)
+        self.write("/estimate/state", log_time, msg)
+        if self._fox is not None:
+            self._fox.position("estimate", rec.t_unix_utc_s, rec.r_j2000_m, log_time, rec.P_rr_m2)
 
     def on_truth(self, rec: TruthRecord) -> None:
-        self.write("/truth/state", *S.truth_message(rec))
+        log_time, msg = S.truth_message(rec)
+        self.write("/truth/state", log_time, msg)
+        if self._fox is not None:
+            self._fox.position("truth", rec.t_unix_utc_s, rec.r_j2000_m, log_time)
 
     def on_error(self, rec: ErrorRecord) -> None:
         self.write("/estimate/error", *S.error_message(rec))
@@ -182,9 +207,12 @@ def _read(path: str | Path, topics: set[str] | None, decode: bool = True) -> Mca
         topic = channel.topic
         if topics is not None and topic not in topics:
             return
+        is_json = channel.message_encoding == "json"
+        if topics is None and not is_json:  # the Foxglove channels are read by name only
+            return
         if topic not in schemas and schema is not None and schema.encoding == "jsonschema":
             schemas[topic] = json.loads(schema.data)
-        out.setdefault(topic, []).append(json.loads(message.data) if decode else message.data)
+        out.setdefault(topic, []).append(json.loads(message.data) if decode and is_json else message.data)
         times.setdefault(topic, []).append(int(message.log_time))
 
     try:
@@ -217,7 +245,10 @@ def _read(path: str | Path, topics: set[str] | None, decode: bool = True) -> Mca
 
 
 def read_mcap(path: str | Path, topics: set[str] | None = None) -> McapReadResult:
-    """Read (decoded JSON) messages, schemas and the finished/truncated flags of an MCAP file."""
+    """Read (decoded JSON) messages, schemas and the finished/truncated flags of an MCAP file.
+
+    With ``topics=None`` only the JSON topics are read; a non-JSON topic (the Foxglove channels) named
+    in ``topics`` comes back as the raw encoded messages (bytes)."""
     return _read(path, topics)
 
 

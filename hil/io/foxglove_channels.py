@@ -1,0 +1,176 @@
+"""Foxglove well-known channels beside the JSON topics of an MCAP run: a Map and a 3D scene.
+
+Messages are built and encoded by ``foxglove-sdk`` (:mod:`foxglove.messages`) and written with the
+schema it publishes for them (``foxglove.LocationFix`` …, protobuf ``FileDescriptorSet``), so
+Foxglove's Map and 3D panels read them as they read the SDK's own recordings.  Topics::
+
+    /foxglove/location/estimate   foxglove.LocationFix     sub-satellite point of the estimate (WGS-84;
+                                                           altitude = ellipsoidal height, m) with the
+                                                           position covariance in ENU, m²
+    /foxglove/location/truth      foxglove.LocationFix     the same for the truth (when given)
+    /foxglove/tf                  foxglove.FrameTransforms J2000 → ITRF (the Earth's rotation),
+                                                           J2000 → estimate, J2000 → truth (m)
+    /foxglove/scene               foxglove.SceneUpdate     the WGS-84 Earth (an ellipsoid in ITRF), both
+                                                           orbits as line strips in J2000 (one entity per
+                                                           ``TRAIL_CHUNK`` samples, kept) and spheres at
+                                                           the current positions
+
+The ITRF rotation is the display one of :mod:`hil.io.geo` (UT1 − UTC and polar motion taken as 0).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from hil.io.geo import j2000_to_itrf_matrices
+
+__all__ = ["FOXGLOVE_TOPICS", "TRAIL_CHUNK", "FoxgloveChannels"]
+
+#: topic → foxglove message class name.
+FOXGLOVE_TOPICS: dict[str, str] = {
+    "/foxglove/location/estimate": "LocationFix",
+    "/foxglove/location/truth": "LocationFix",
+    "/foxglove/tf": "FrameTransforms",
+    "/foxglove/scene": "SceneUpdate",
+}
+#: samples per orbit line-strip entity (each entity is written once and kept by the 3D panel).
+TRAIL_CHUNK = 50
+_WGS84_A_M = 6378137.0
+_WGS84_B_M = 6356752.314245
+_COLORS = {"estimate": (0.12, 0.47, 0.71), "truth": (0.17, 0.63, 0.17)}
+
+
+def _quat_xyzw(m: np.ndarray) -> tuple[float, float, float, float]:
+    """Unit quaternion (x, y, z, w) of a rotation matrix."""
+    from scipy.spatial.transform import Rotation
+
+    x, y, z, w = Rotation.from_matrix(m).as_quat()
+    return float(x), float(y), float(z), float(w)
+
+
+def _enu(lat_deg: float, lon_deg: float) -> np.ndarray:
+    """Rows: east, north, up unit vectors in ITRF at a geodetic latitude/longitude."""
+    la, lo = np.radians(lat_deg), np.radians(lon_deg)
+    sl, cl, so, co = np.sin(la), np.cos(la), np.sin(lo), np.cos(lo)
+    return np.array([[-so, co, 0.0], [-sl * co, -sl * so, cl], [cl * co, cl * so, sl]])
+
+
+class FoxgloveChannels:
+    """Builds the Foxglove messages of a run; ``write(topic, log_time_ns, data)`` adds one encoded message.
+
+    ``schemas()`` lists ``(topic, schema name, schema encoding, schema data)`` for registration.
+    """
+
+    def __init__(self, write: Any) -> None:
+        import foxglove.messages as fm
+
+        self._fm = fm
+        self._write = write
+        self._earth_sent = False
+        self._trail: dict[str, list[list[float]]] = {"estimate": [], "truth": []}
+        self._trail_n: dict[str, int] = {"estimate": 0, "truth": 0}
+        self._u_cache: tuple[float, np.ndarray] | None = None
+        self._last: tuple[Any, int] | None = None
+
+    def schemas(self) -> list[tuple[str, str, str, bytes]]:
+        out = []
+        for topic, cls_name in FOXGLOVE_TOPICS.items():
+            sch = getattr(self._fm, cls_name).get_schema()
+            out.append((topic, sch.name, sch.encoding, bytes(sch.data)))
+        return out
+
+    # ----------------------------------------------------------------- helpers
+    def _u(self, t: float) -> np.ndarray:
+        if self._u_cache is None or self._u_cache[0] != t:
+            self._u_cache = (t, j2000_to_itrf_matrices([t])[0])
+        return self._u_cache[1]
+
+    def _stamp(self, t: float) -> Any:
+        from hil.io.schemas import time_ns
+
+        sec, nsec = divmod(time_ns(t), 1_000_000_000)  # the JSON topics' timestamps
+        return self._fm.Timestamp(sec=sec, nsec=nsec)
+
+    def _color(self, who: str, a: float = 1.0) -> Any:
+        r, g, b = _COLORS[who]
+        return self._fm.Color(r=r, g=g, b=b, a=a)
+
+    def _pose(self, p: Any = (0.0, 0.0, 0.0)) -> Any:
+        fm = self._fm
+        return fm.Pose(position=fm.Vector3(x=float(p[0]), y=float(p[1]), z=float(p[2])),
+                       orientation=fm.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))
+
+    # ------------------------------------------------------------------ records
+    def position(self, who: str, t: float, r_j2000_m: Any, log_time_ns: int, p_rr_m2: Any = None) -> None:
+        """One position of ``who`` (``estimate`` or ``truth``): LocationFix, its frame, the scene."""
+        from hil.physics.frames import geodetic_from_itrf
+
+        fm = self._fm
+        r = np.asarray(r_j2000_m, dtype=np.float64)
+        u = self._u(t)
+        lat_r, lon_r, h = geodetic_from_itrf(u @ r)
+        lat, lon = float(np.degrees(lat_r)), float(np.degrees(lon_r))
+        stamp = self._stamp(t)
+        cov: list[float] | None = None
+        cov_type = fm.LocationFixPositionCovarianceType.Unknown
+        if p_rr_m2 is not None:
+            e = _enu(lat, lon) @ u
+            cov = (e @ np.asarray(p_rr_m2, dtype=np.float64) @ e.T).reshape(-1).tolist()
+            cov_type = fm.LocationFixPositionCovarianceType.Known
+        fix = fm.LocationFix(timestamp=stamp, frame_id=who, latitude=lat, longitude=lon, altitude=float(h),
+                             position_covariance=cov, position_covariance_type=cov_type,
+                             color=self._color(who))
+        self._write(f"/foxglove/location/{who}", log_time_ns, fix.encode())
+        tfs = [fm.FrameTransform(timestamp=stamp, parent_frame_id="J2000", child_frame_id=who,
+                                 translation=fm.Vector3(x=float(r[0]), y=float(r[1]), z=float(r[2])),
+                                 rotation=fm.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))]
+        if who == "estimate":  # one Earth rotation per sample (the truth shares the time)
+            qx, qy, qz, qw = _quat_xyzw(u.T)  # ITRF axes in J2000: p_J2000 = Uᵀ p_ITRF
+            tfs.insert(0, fm.FrameTransform(timestamp=stamp, parent_frame_id="J2000", child_frame_id="ITRF",
+                                            translation=fm.Vector3(x=0.0, y=0.0, z=0.0),
+                                            rotation=fm.Quaternion(x=qx, y=qy, z=qz, w=qw)))
+        self._write("/foxglove/tf", log_time_ns, fm.FrameTransforms(transforms=tfs).encode())
+        self._scene(who, stamp, r, log_time_ns)
+
+    def _strip(self, who: str, stamp: Any) -> Any:
+        fm = self._fm
+        k = self._trail_n[who]
+        self._trail_n[who] = k + 1
+        trail = self._trail[who]
+        self._trail[who] = [trail[-1]]  # the next strip starts where this one ends
+        return fm.SceneEntity(
+            timestamp=stamp, frame_id="J2000", id=f"orbit/{who}/{k}",
+            lines=[fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineStrip, pose=self._pose(), thickness=2.0,
+                                    scale_invariant=True, color=self._color(who),
+                                    points=[fm.Point3(x=p[0], y=p[1], z=p[2]) for p in trail])])
+
+    def finish(self) -> None:
+        """Write the orbits' last, partial strips."""
+        if self._last is None:
+            return
+        stamp, log_time_ns = self._last
+        entities = [self._strip(who, stamp) for who in ("estimate", "truth") if len(self._trail[who]) > 1]
+        if entities:
+            self._write("/foxglove/scene", log_time_ns, self._fm.SceneUpdate(entities=entities).encode())
+
+    def _scene(self, who: str, stamp: Any, r: np.ndarray, log_time_ns: int) -> None:
+        fm = self._fm
+        self._last = (stamp, log_time_ns)
+        entities = []
+        if not self._earth_sent:
+            self._earth_sent = True
+            size = fm.Vector3(x=2 * _WGS84_A_M, y=2 * _WGS84_A_M, z=2 * _WGS84_B_M)
+            entities.append(fm.SceneEntity(
+                timestamp=stamp, frame_id="ITRF", id="earth", frame_locked=True,
+                spheres=[fm.SpherePrimitive(pose=self._pose(), size=size,
+                                            color=fm.Color(r=0.24, g=0.39, b=0.63, a=0.7))]))
+        self._trail[who].append(r.tolist())
+        if len(self._trail[who]) > TRAIL_CHUNK:
+            entities.append(self._strip(who, stamp))
+        entities.append(fm.SceneEntity(
+            timestamp=stamp, frame_id="J2000", id=f"current/{who}",
+            spheres=[fm.SpherePrimitive(pose=self._pose(r), color=self._color(who),
+                                        size=fm.Vector3(x=2.0e5, y=2.0e5, z=2.0e5))]))
+        self._write("/foxglove/scene", log_time_ns, fm.SceneUpdate(entities=entities).encode())
