@@ -20,6 +20,7 @@ The ITRF rotation is the display one of :mod:`hil.io.geo` (UT1 − UTC and polar
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -43,11 +44,23 @@ _COLORS = {"estimate": (0.12, 0.47, 0.71), "truth": (0.17, 0.63, 0.17)}
 
 
 def _quat_xyzw(m: np.ndarray) -> tuple[float, float, float, float]:
-    """Unit quaternion (x, y, z, w) of a rotation matrix."""
-    from scipy.spatial.transform import Rotation
-
-    x, y, z, w = Rotation.from_matrix(m).as_quat()
-    return float(x), float(y), float(z), float(w)
+    """Unit quaternion (x, y, z, w) of a rotation matrix (Shepperd's method: the largest of w, x, y, z
+    first, so no division by a small number)."""
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = m.tolist()
+    tr = m00 + m11 + m22
+    if tr >= max(m00, m11, m22):
+        w = 0.5 * math.sqrt(1.0 + tr)
+        x, y, z = (m21 - m12) / (4 * w), (m02 - m20) / (4 * w), (m10 - m01) / (4 * w)
+    elif m00 >= m11 and m00 >= m22:
+        x = 0.5 * math.sqrt(1.0 + m00 - m11 - m22)
+        w, y, z = (m21 - m12) / (4 * x), (m01 + m10) / (4 * x), (m02 + m20) / (4 * x)
+    elif m11 >= m22:
+        y = 0.5 * math.sqrt(1.0 + m11 - m00 - m22)
+        w, x, z = (m02 - m20) / (4 * y), (m01 + m10) / (4 * y), (m12 + m21) / (4 * y)
+    else:
+        z = 0.5 * math.sqrt(1.0 + m22 - m00 - m11)
+        w, x, y = (m10 - m01) / (4 * z), (m02 + m20) / (4 * z), (m12 + m21) / (4 * z)
+    return x, y, z, w
 
 
 def _enu(lat_deg: float, lon_deg: float) -> np.ndarray:
