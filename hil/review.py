@@ -1,6 +1,6 @@
 """``hil review RUN.mcap``: error statistics of a run, over a time window (default 20–48 h, SPEC §4, §6).
 
-    hil review RUN.mcap [--json] [--window-h A B] [--plot F.png]
+    hil review RUN.mcap [--json] [--window-h A B] [--plot F.png | --plot DIR]
 
 Reads ``/estimate/error`` (or, when a recording has none, recomputes the errors from
 ``/estimate/state`` and ``/truth/state``), ``/estimate/residual`` and ``/health`` of an MCAP — also
@@ -29,7 +29,9 @@ truth's RSW frame):
 ``acquisition_exit_h``      when the filter left acquisition mode (None: never in it / never left)
 =========================== ===================================================================
 
-``--plot F.png`` draws RSS and R/A/C with ±3σ over the whole arc, the window shaded (matplotlib, Agg).
+``--plot F.png`` draws RSS and R/A/C with ±3σ over the whole arc, the window shaded (matplotlib, Agg);
+``--plot DIR`` writes every figure of :func:`plot_review` into DIR (errors, residuals, state, ground
+track) and lists them as ``file://`` links (``--json``: ``figures``, name → path).
 """
 
 from __future__ import annotations
@@ -43,6 +45,7 @@ from typing import Any
 from hil.errors import ConfigError, DataError
 
 __all__ = ["DEFAULT_WINDOW_H", "ErrorTrack", "error_track", "review_stats", "time_below_h", "plot_errors",
+           "plot_review",
            "register", "run"]
 
 #: SPEC §4: the default statistics window, h.
@@ -307,6 +310,107 @@ def plot_errors(path: str | Path, out_png: str | Path,
     return out
 
 
+def plot_review(path: str | Path, out_dir: str | Path,
+                window_h: tuple[float, float] = DEFAULT_WINDOW_H) -> dict[str, Path]:
+    """The review's figures as PNGs in ``out_dir``: ``errors.png`` (:func:`plot_errors`, when the run has
+    a truth), ``residuals.png`` (NIS accepted/rejected, innovation), ``state.png`` (σ position, B*,
+    biases, acquisition) and ``ground_track.png`` (sub-satellite points of the estimate and the truth).
+    Returns name → path of the figures written."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from hil.io.geo import subsatellite_points
+    from hil.io.mcap_sink import read_mcap
+
+    out = Path(out_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"--plot {out}: cannot create the directory: {exc}") from None
+    topics = read_mcap(path, {"/estimate/residual", "/estimate/state", "/truth/state"}).topics
+    figs: dict[str, Path] = {}
+    try:
+        figs["errors"] = plot_errors(path, out / "errors.png", window_h)
+    except DataError:
+        pass  # no truth: no error figure
+    resid = topics.get("/estimate/residual") or []
+    if resid:
+        t = np.array([m["t_s"] for m in resid]) / 3600.0
+        acc = np.array([bool(m["accepted"]) for m in resid])
+        nis = np.array([_nan(m["nis"]) for m in resid])
+        nu = np.array([[_nan(v) for v in m["innovation"]] for m in resid])
+        fig, axes = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+        axes[0].plot(t[acc], nis[acc], "C2.", ms=1.5, label="accepted")
+        axes[0].plot(t[~acc], nis[~acc], "C3x", ms=4, label="rejected")
+        axes[0].set_ylabel("NIS")
+        axes[0].legend(loc="upper right", fontsize=8)
+        for i in range(nu.shape[1]):
+            axes[1].plot(t[acc], nu[acc, i], lw=0.6, label=f"ν_{'xyz'[i]}" if nu.shape[1] == 3 else f"ν_{i}")
+        axes[1].set_ylabel("innovation (nT)")
+        axes[1].legend(loc="upper right", fontsize=8)
+        axes[1].set_xlabel("time since epoch (h)")
+        for ax in axes:
+            ax.grid(True, lw=0.3)
+        fig.tight_layout()
+        figs["residuals"] = out / "residuals.png"
+        fig.savefig(figs["residuals"], dpi=110)
+        plt.close(fig)
+    states = topics.get("/estimate/state") or []
+    if states:
+        t = np.array([m["t_s"] for m in states]) / 3600.0
+        fig, axes = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
+        axes[0].semilogy(t, [m["sigma_pos_m"] / 1000.0 for m in states], "C2-", lw=0.8)
+        axes[0].set_ylabel("σ position (km)")
+        acq = np.array([bool(m["acquisition"]) for m in states])
+        if acq.any():
+            axes[0].fill_between(t, 0, 1, where=acq, color="orange", alpha=0.2,
+                                 transform=axes[0].get_xaxis_transform(), label="acquiring")
+            axes[0].legend(loc="upper right", fontsize=8)
+        axes[1].plot(t, [_nan(m["bstar_m2_kg"]) for m in states], "C8-", lw=0.8)
+        axes[1].set_ylabel("B* (m²/kg)")
+        bias = np.array([m["bias_nT"] for m in states], dtype=float)
+        for i in range(bias.shape[1] if bias.ndim == 2 else 0):
+            axes[2].plot(t, bias[:, i], lw=0.8, label="xyz"[i] if bias.shape[1] == 3 else str(i))
+        if bias.ndim == 2 and bias.shape[1]:
+            axes[2].legend(loc="upper right", fontsize=8)
+        else:
+            axes[2].text(0.5, 0.5, "no bias in this filter's state", transform=axes[2].transAxes,
+                         ha="center", va="center", color="0.4")
+        axes[2].set_ylabel("bias (nT)")
+        axes[2].set_xlabel("time since epoch (h)")
+        for ax in axes:
+            ax.grid(True, lw=0.3)
+        fig.tight_layout()
+        figs["state"] = out / "state.png"
+        fig.savefig(figs["state"], dpi=110)
+        plt.close(fig)
+        fig, ax = plt.subplots(figsize=(9, 4.8))
+        tracks = ((topics.get("/truth/state") or [], "C2.", "truth"), (states, "C0.", "estimate"))
+        for msgs, style, label in tracks:
+            if not msgs:
+                continue
+            tu = np.array([m["timestamp"]["sec"] + m["timestamp"]["nsec"] * 1e-9 for m in msgs])
+            lat, lon, _ = subsatellite_points(tu, np.array([m["r_j2000_m"] for m in msgs]))
+            ax.plot(lon, lat, style, ms=0.8 if label == "estimate" else 1.6, label=label)
+        ax.set_xlim(-180, 180)
+        ax.set_ylim(-90, 90)
+        ax.set_xticks(range(-180, 181, 30))
+        ax.set_yticks(range(-90, 91, 30))
+        ax.set_xlabel("longitude (°)")
+        ax.set_ylabel("latitude (°)")
+        ax.set_title("ground track (sub-satellite points)")
+        ax.grid(True, lw=0.3)
+        ax.legend(loc="upper right", fontsize=8, markerscale=6)
+        fig.tight_layout()
+        figs["ground_track"] = out / "ground_track.png"
+        fig.savefig(figs["ground_track"], dpi=110)
+        plt.close(fig)
+    return figs
+
+
 def register(subparsers: Any) -> None:
     """Add ``review`` to the ``hil`` command line."""
     p = subparsers.add_parser("review", help="error statistics of a run's MCAP", description=__doc__,
@@ -315,7 +419,8 @@ def register(subparsers: Any) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--window-h", nargs=2, type=float, metavar=("A", "B"), default=list(DEFAULT_WINDOW_H),
                    help="statistics window, hours since the epoch (default 20 48)")
-    p.add_argument("--plot", type=Path, metavar="F.png", help="write a PNG of the errors with ±3σ")
+    p.add_argument("--plot", type=Path, metavar="F.png|DIR",
+                   help="F.png: a PNG of the errors with ±3σ; DIR: every review figure as a PNG in DIR")
     p.set_defaults(func=run)
 
 
@@ -332,7 +437,10 @@ def run(args: argparse.Namespace) -> int:
     window = (float(args.window_h[0]), float(args.window_h[1]))
     st = review_stats(args.mcap, window)
     if args.plot is not None:
-        st["plot"] = str(plot_errors(args.mcap, args.plot, window))
+        if args.plot.suffix.lower() == ".png":
+            st["plot"] = str(plot_errors(args.mcap, args.plot, window))
+        else:
+            st["figures"] = {k: str(v) for k, v in plot_review(args.mcap, args.plot, window).items()}
     if args.json:
         print(json.dumps(_json_safe(st), allow_nan=False, default=str))
         return 0
@@ -364,4 +472,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"  acquisition left at    {st['acquisition_exit_h']:.3f} h")
     if "plot" in st:
         print(f"  plot                   {st['plot']}")
+    for name, fig in st.get("figures", {}).items():
+        print(f"  figure {name:<15} {Path(fig).resolve().as_uri()}")
     return 0

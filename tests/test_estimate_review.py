@@ -115,6 +115,25 @@ def test_review_cli_json_and_plot(fake_run: dict[str, Any], tmp_path: Path, caps
     assert main(["review", str(tmp_path / "missing.mcap")]) == 2
 
 
+def test_review_plot_dir_writes_every_figure_and_links_them(fake_run: dict[str, Any], tmp_path: Path,
+                                                             capsys: pytest.CaptureFixture[str]) -> None:
+    import matplotlib.image as mpimg
+
+    out = tmp_path / "figs"
+    assert main(["review", str(fake_run["dir"] / "run.mcap"), "--plot", str(out)]) == 0
+    text = capsys.readouterr().out
+    names = ("errors", "residuals", "state", "ground_track")
+    for name in names:
+        png = out / f"{name}.png"
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+        assert png.resolve().as_uri() in text, name  # linked from the text output
+        img = mpimg.imread(png)
+        assert img.shape[0] > 300 and img[..., :3].std() > 0.05, name  # a drawn figure, not a blank page
+    assert main(["review", str(fake_run["dir"] / "run.mcap"), "--json", "--plot", str(out)]) == 0
+    obj = json.loads(capsys.readouterr().out)
+    assert sorted(obj["figures"]) == sorted(names)
+
+
 # ------------------------------------------------------------------------------ real recording
 SCENARIO = """
 name = "est-test-600km"
