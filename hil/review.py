@@ -27,6 +27,8 @@ truth's RSW frame):
 ``time_to_5km_h``           first time after which the RSS stays below 5 km (None if it ends above)
 ``first_below_5km_h``       first time the RSS is below 5 km at all (None if never)
 ``acquisition_exit_h``      when the filter left acquisition mode (None: never in it / never left)
+``smooth_rss_mean_km``, ``smooth_rss_max_km``   the RTS smoother's RSS in the window, when the run
+                            has ``/smooth/error`` (``hil estimate RUN.mcap --smooth``); else None
 =========================== ===================================================================
 
 ``--plot F.png`` draws RSS and R/A/C with ±3σ over the whole arc, the window shaded (matplotlib, Agg);
@@ -170,7 +172,7 @@ def review_stats(path: str | Path, window_h: tuple[float, float] = DEFAULT_WINDO
     p = Path(path)
     if not p.is_file():
         raise ConfigError(f"{p}: no such MCAP file")
-    res = read_mcap(p, {"/estimate/error", "/estimate/residual", "/health", "/mag/reject"})
+    res = read_mcap(p, {"/estimate/error", "/estimate/residual", "/health", "/mag/reject", "/smooth/error"})
     topics = res.topics
     if not topics.get("/estimate/error"):  # recompute from states and truth (decoding states is slow)
         topics.update(read_mcap(p, {"/estimate/state", "/truth/state"}).topics)
@@ -213,6 +215,14 @@ def review_stats(path: str | Path, window_h: tuple[float, float] = DEFAULT_WINDO
             exit_h = float(h["transitions"][0]["t_s"]) / 3600.0
             break
     out["acquisition_exit_h"] = exit_h
+    # ----- the RTS smoother's track (``hil estimate RUN.mcap --smooth``)
+    sm = topics.get("/smooth/error") or []
+    t_sm = np.array([m["t_s"] / 3600.0 for m in sm])
+    w_sm = (t_sm >= lo) & (t_sm <= hi) if sm else np.zeros(0, dtype=bool)
+    rss_sm = np.array([m["rss_km"] for m in sm])[w_sm] if sm else np.zeros(0)
+    out.update({"smooth_n_window": int(rss_sm.size),
+                "smooth_rss_mean_km": float(rss_sm.mean()) if rss_sm.size else None,
+                "smooth_rss_max_km": float(rss_sm.max()) if rss_sm.size else None})
     # ----- errors
     keys_km = ("rss_mean_km", "rss_rms_km", "rss_max_km", "radial_max_km", "along_max_km", "cross_max_km",
                "radial_rms_km", "along_rms_km", "cross_rms_km")
@@ -462,6 +472,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"  NEES mean (r,v | r)    {_fmt(st['nees_mean'], '.2f')} | "
               f"{_fmt(st['nees_pos_mean'], '.2f')}  (consistent: 6 | 3)")
         print(f"  time to < 5 km         {_fmt(st['time_to_5km_h'])} h")
+    if st["smooth_rss_mean_km"] is not None:
+        print(f"  smoother RSS mean/max  {st['smooth_rss_mean_km']:.3f} / {st['smooth_rss_max_km']:.3f} km "
+              f"({st['smooth_n_window']} samples; filter above)")
     iv = st["nis_interval_95"]
     ivs = "–" if iv is None else f"[{iv[0]:.3f}, {iv[1]:.3f}]"
     print(f"  NIS mean               {_fmt(st['nis_mean'])} (dof {st['nis_dof']}, 95 % interval {ivs}, "

@@ -325,6 +325,42 @@ def test_live_estimates_equal_hil_estimate_offline(e2e: dict[str, Any], tmp_path
     np.testing.assert_array_equal(live["/estimate/error"][-1]["rss_km"], off.final_error["rss_km"])
 
 
+def test_estimate_on_the_service_mcap_is_bit_identical_and_smooths(
+        e2e: dict[str, Any], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from hil.review import review_stats
+
+    out = tmp_path / "re"
+    # the scenario comes from the recording's metadata; the truth from its /truth/state
+    assert main(["estimate", str(e2e["mcap"]), "--smooth", "--quiet", "--out", str(out), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    stem = Path(e2e["mcap"]).stem + ".estimate"
+    assert summary["mcap"] == str(out / f"{stem}.mcap") and summary["rrd"] == str(out / f"{stem}.rrd")
+    live = read_mcap(e2e["mcap"]).topics
+    again = read_mcap(out / f"{stem}.mcap").topics
+    states_equal(live["/estimate/state"], again["/estimate/state"])  # bit-identical, every sample
+    for topic in ("/estimate/residual", "/estimate/error", "/mag/sample", "/truth/state"):
+        assert live[topic] == again[topic], topic
+    # the smoother's track: a state at every epoch of the filter (here the first sample is at the
+    # filter's initial epoch), an error against the truth at each
+    smooth = again["/smooth/state"]
+    assert [m["t_s"] for m in smooth] == [m["t_s"] for m in live["/estimate/state"]]
+    assert len(again["/smooth/error"]) == N_SAMPLES
+    last, filt = smooth[-1], live["/estimate/state"][-1]
+    assert last["r_j2000_m"] == filt["r_j2000_m"]  # at the end, smoothed = filtered
+    np.testing.assert_array_equal(np.array(last["covariance"]), np.array(filt["covariance"]))
+    st = review_stats(out / f"{stem}.mcap", (0.0, 2.0))
+    assert st["smooth_rss_mean_km"] is not None and st["smooth_rss_mean_km"] < st["rss_mean_km"]
+    assert main(["review", str(out / f"{stem}.mcap"), "--window-h", "0", "2"]) == 0
+    assert "smoother RSS mean/max" in capsys.readouterr().out
+    import rerun as rr
+
+    rows: dict[str, int] = {}
+    for ch in rr.chunk.RrdReader(str(out / f"{stem}.rrd")).stream():
+        if not ch.is_static:
+            rows[ch.entity_path] = rows.get(ch.entity_path, 0) + ch.num_rows
+    assert rows["/smooth/rss_km"] == len(again["/smooth/error"]) == rows["/error/radial/smoothed_km"]
+
+
 def test_replay_was_fast_and_lossless(e2e: dict[str, Any]) -> None:
     # ~2,000 frames/s: 2,255 frames in about 1.1 s (bounded generously for a loaded machine)
     assert e2e["t_play"] < 15.0

@@ -101,6 +101,14 @@ class McapSink(Sink):
         self._closed = False
 
     # --------------------------------------------------------------- writing
+    def add_json_topic(self, topic: str, schema_name: str, schema: dict[str, Any]) -> None:
+        """Register one more JSON topic (with its jsonschema) beside those of :mod:`hil.io.schemas`."""
+        if topic in self._channels:
+            return
+        sid = self._w.register_schema(name=schema_name, encoding="jsonschema",
+                                      data=json.dumps(schema, ensure_ascii=False).encode())
+        self._channels[topic] = self._w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+
     def write(self, topic: str, log_time_ns: int, message: dict[str, Any]) -> None:
         """Add one message (already in its schema's form) to ``topic``."""
         self._write_raw(topic, log_time_ns, S.encode_json(message))

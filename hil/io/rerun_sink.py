@@ -13,6 +13,8 @@ Everything is on one timeline, ``mission_time`` (the sample time tags, POSIX UTC
     state/bstar_m2_kg, state/bias_nT/{x,y,z}, state/sigma_pos_km
     state/mode                                 the filter's mode as a step: 0 tracking, 1 acquiring,
                                                2 re-acquiring, 3 lost
+    smooth/rss_km, error/{axis}/smoothed_km, error/{axis}/smoothed_plus3sigma_km
+                                               the RTS smoother's track (``hil estimate --smooth``)
     orbit/estimate, orbit/truth                J2000 positions, km (Points3D per sample: the orbits)
     orbit/current/{estimate,truth}             the same, shown at the time cursor only
     orbit/earth, orbit/earth_grid              static WGS-84 ellipsoid (solid mesh + wireframe), km
@@ -64,8 +66,8 @@ _MODE_COLORS: dict[str, tuple[int, int, int]] = {"tracking": (30, 30, 30), "acqu
 RAC_RANGE_KM = (-5.0, 5.0)
 #: (origin, contents, title, y-range or None for auto) of every time-series view of :func:`make_blueprint`.
 TIME_SERIES_VIEWS: tuple[tuple[str, tuple[str, ...], str, tuple[float, float] | None], ...] = (
-    ("/", ("/error/rss_km", "/markers/rejected"), "RSS error (km); orange: acquiring, red: lost, × rejected",
-     None),
+    ("/", ("/error/rss_km", "/smooth/rss_km", "/markers/rejected"),
+     "RSS error (km); orange: acquiring, red: lost, × rejected", None),
     ("/error/radial", ("$origin/**",), "Radial error ±3σ (km)", RAC_RANGE_KM),
     ("/error/along", ("$origin/**",), "Along-track error ±3σ (km)", RAC_RANGE_KM),
     ("/error/cross", ("$origin/**",), "Cross-track error ±3σ (km)", RAC_RANGE_KM),
@@ -313,6 +315,31 @@ class RerunSink(Sink):
         if np.isfinite(rec.nees_pos):
             c.add("error/nees_pos", t, rec.nees_pos)
         self.n_errors += 1
+
+    def log_smoothed(self, t_unix_utc_s: Any, rss_km: Any, rsw_km: Any | None = None,
+                     sigma3_rsw_km: Any | None = None) -> None:
+        """The smoother's track, sent at once: ``smooth/rss_km`` (in the RSS panel) and, with a truth,
+        ``smooth/{radial,along,cross}/error_km`` (in the R/A/C panels), ``smooth/.../plus3sigma_km``."""
+        rr = self._rr
+        idx = [rr.TimeColumn(TIMELINE, timestamp=np.asarray(t_unix_utc_s, dtype=np.float64))]
+        send = self.rec.send_columns
+        self.rec.log("smooth/rss_km", rr.SeriesLines(colors=[[148, 103, 189]], names=["RSS smoothed"]),
+                     static=True)
+        send("smooth/rss_km", indexes=idx, columns=rr.Scalars.columns(scalars=np.asarray(rss_km)))
+        if rsw_km is None:
+            return
+        rsw = np.asarray(rsw_km, dtype=np.float64).reshape(-1, 3)
+        sig = None if sigma3_rsw_km is None else np.asarray(sigma3_rsw_km, dtype=np.float64).reshape(-1, 3)
+        for i, a in enumerate(_AXES):
+            self.rec.log(f"error/{a}/smoothed_km", rr.SeriesLines(colors=[[148, 103, 189]],
+                                                                  names=[f"{a} smoothed"]), static=True)
+            send(f"error/{a}/smoothed_km", indexes=idx, columns=rr.Scalars.columns(scalars=rsw[:, i]))
+            if sig is not None:
+                self.rec.log(f"error/{a}/smoothed_plus3sigma_km",
+                             rr.SeriesLines(colors=[[197, 176, 213]], widths=[1.0], names=["+3σ smoothed"]),
+                             static=True)
+                send(f"error/{a}/smoothed_plus3sigma_km", indexes=idx,
+                     columns=rr.Scalars.columns(scalars=sig[:, i]))
 
     # --------------------------------------------------------------- output
     def _send_positions(self, who: str, ts: list[float], pos_km: Any) -> None:
