@@ -29,6 +29,8 @@ truth's RSW frame):
 ``acquisition_exit_h``      when the filter left acquisition mode (None: never in it / never left)
 ``smooth_rss_mean_km``, ``smooth_rss_max_km``   the RTS smoother's RSS in the window, when the run
                             has ``/smooth/error`` (``hil estimate RUN.mcap --smooth``); else None
+``mode_counts``             states per mode (acquiring, tracking, lost, reacquiring) over the run
+``n_lost``                  losses of lock the monitor declared (incl. physically impossible states)
 =========================== ===================================================================
 
 ``--plot F.png`` draws RSS and R/A/C with ±3σ over the whole arc, the window shaded (matplotlib, Agg);
@@ -223,6 +225,11 @@ def review_stats(path: str | Path, window_h: tuple[float, float] = DEFAULT_WINDO
     out.update({"smooth_n_window": int(rss_sm.size),
                 "smooth_rss_mean_km": float(rss_sm.mean()) if rss_sm.size else None,
                 "smooth_rss_max_km": float(rss_sm.max()) if rss_sm.size else None})
+    # ----- modes (hil.estimation.lock): counts of states per mode, losses
+    last = health[-1] if health else {}
+    out["mode_counts"] = dict(last.get("mode_counts") or {})
+    out["n_lost"] = int((last.get("counters") or {}).get("mode_lost", 0)
+                        + (last.get("counters") or {}).get("mode_impossible_state", 0))
     # ----- errors
     keys_km = ("rss_mean_km", "rss_rms_km", "rss_max_km", "radial_max_km", "along_max_km", "cross_max_km",
                "radial_rms_km", "along_rms_km", "cross_rms_km")
@@ -483,6 +490,9 @@ def run(args: argparse.Namespace) -> int:
           f"{st['n_input_rejects']}")
     if st["acquisition_exit_h"] is not None:
         print(f"  acquisition left at    {st['acquisition_exit_h']:.3f} h")
+    if st.get("mode_counts"):
+        counts = ", ".join(f"{k} {v}" for k, v in sorted(st["mode_counts"].items()))
+        print(f"  states by mode         {counts}; losses of lock {st['n_lost']}")
     if "plot" in st:
         print(f"  plot                   {st['plot']}")
     for name, fig in st.get("figures", {}).items():

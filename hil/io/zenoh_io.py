@@ -4,7 +4,7 @@ Key expressions (``<sc>`` = spacecraft, the scenario's ``name`` unless ``--space
 
     hil/<sc>/state             put per filter step       publisher, congestion control DROP
     hil/<sc>/residual          put per measurement       publisher, DROP
-    hil/<sc>/health            put per health record     publisher, DROP, priority DATA_LOW
+    hil/<sc>/health            put per health record     publisher, DROP
     hil/<sc>/<kind>/latest     queryable (kind = state | residual | health): replies with the latest
                                payload published on ``hil/<sc>/<kind>``; a query on
                                ``hil/<sc>/*/latest`` gets all three
@@ -25,6 +25,12 @@ the JSON Schema: the MCAP topic's schema with ``pub`` added)::
 rules for mappings (:func:`to_jsonable`): numpy arrays → nested lists, numpy scalars → numbers, NaN/±inf →
 ``null`` (JSON has no NaN), ``datetime`` → ISO-8601 with ``Z``, enums → their value, dataclasses
 and mappings → objects, bytes → lower-case hex string, anything else → ``str()``.
+
+**One priority for every kind.**  Zenoh keeps the order of puts only within a priority: a health
+record on a lower priority than the states reached a subscriber after later states (measured: with
+DATA_LOW, 277 of 300 health records arrived behind states recorded after them), so its
+``samples_processed`` looked behind the states already seen.  All kinds use priority DATA, so a
+subscriber sees every record in the order the pipeline emitted it (tests/test_zenoh_io.py).
 
 **Why DROP everywhere.** A zenoh publisher with congestion control BLOCK waits when a peer's
 transmission queue is full, i.e. a slow or stalled subscriber would stall ``on_state`` and with it
@@ -47,7 +53,8 @@ logged once per kind.
 endpoints (flags) → the zenoh config file (JSON5 or YAML: endpoints, TLS under
 ``transport/link/tls``, ``access_control``, ``transport/auth/usrpwd``...) → the embedded default
 peer mode, multicast scouting off, listening on ``tcp/127.0.0.1:7447`` (SPEC §5).  A default is
-applied only where the file leaves the key unset.
+applied only where the file leaves the key unset, and a file that asks for TLS never gets the
+plain-TCP listen default (docs/zenoh-security.md: TLS, mutual TLS, access control).
 
 Example (two sessions in one process)::
 
@@ -85,7 +92,7 @@ __all__ = [
     "DEFAULT_ENDPOINT", "DEFAULT_LISTEN", "DEFAULT_CONNECT_WATCH", "KINDS", "PAYLOAD_SCHEMA", "ENCODING",
     "ZenohSink", "ZenohWatcher", "zenoh_config", "open_session", "key_for", "latest_key", "alive_key",
     "check_spacecraft", "spacecraft_of_key", "encode_record", "decode_payload", "to_jsonable",
-    "record_to_dict", "payload_schema",
+    "record_to_dict", "payload_schema", "asks_for_tls",
     "add_zenoh_arguments", "config_from_args",
 ]
 
@@ -320,7 +327,10 @@ def zenoh_config(listen: str | Sequence[str] | None = None, connect: str | Seque
 
     A default is applied only where the file leaves a key unset (zenoh reports unset ``mode``
     and ``scouting/multicast/enabled`` as ``null`` and unset listen endpoints as its per-mode
-    default map), so a file that only adds TLS or access control keeps the loopback peer set-up.
+    default map), so a file that only adds access control keeps the loopback peer set-up.  A file
+    that asks for TLS (:func:`asks_for_tls`: a ``tls/`` or ``quic/`` endpoint, or certificates
+    under ``transport/link/tls``) never gets the plain-TCP default listen endpoint: without its own
+    ``listen`` it listens nowhere.
     """
     if role not in ("serve", "watch"):
         raise ValueError(f"role must be 'serve' or 'watch', got {role!r}")
@@ -337,12 +347,47 @@ def zenoh_config(listen: str | Sequence[str] | None = None, connect: str | Seque
     if listen is not None:
         _set(cfg, "listen/endpoints", _endpoints(listen, "listen"), "listen endpoints")
     elif unset("listen/endpoints"):
-        _set(cfg, "listen/endpoints", list(DEFAULT_LISTEN) if role == "serve" else [], "listen endpoints")
+        plain = role == "serve" and not asks_for_tls(cfg)
+        _set(cfg, "listen/endpoints", list(DEFAULT_LISTEN) if plain else [], "listen endpoints")
     if connect is not None:
         _set(cfg, "connect/endpoints", _endpoints(connect, "connect"), "connect endpoints")
     elif role == "watch" and unset("connect/endpoints"):
         _set(cfg, "connect/endpoints", list(DEFAULT_CONNECT_WATCH), "connect endpoints")
     return cfg
+
+
+#: Keys under ``transport/link/tls`` that configure certificates (zenoh's own names; ``*_base64`` too).
+_TLS_FILE_KEYS = ("root_ca_certificate", "listen_certificate", "listen_private_key", "connect_certificate",
+                  "connect_private_key")
+_SECURE_PROTOCOLS = ("tls/", "quic/")
+
+
+def _flat_endpoints(value: Any) -> list[str]:
+    """Endpoints of a ``listen/endpoints`` or ``connect/endpoints`` value: a list, or a per-mode map."""
+    if isinstance(value, str):
+        return [value]
+    if isinstance(value, Mapping):
+        return [e for v in value.values() for e in _flat_endpoints(v)]
+    if isinstance(value, list):
+        return [e for v in value for e in _flat_endpoints(v)]
+    return []
+
+
+def asks_for_tls(cfg: zenoh.Config) -> bool:
+    """Whether a zenoh config uses TLS: a ``tls/`` or ``quic/`` endpoint to listen on or connect to, or
+    a certificate or key under ``transport/link/tls``."""
+    for key in ("listen/endpoints", "connect/endpoints"):
+        try:
+            eps = _flat_endpoints(json.loads(cfg.get_json(key)))
+        except (zenoh.ZError, ValueError):
+            continue
+        if any(e.startswith(_SECURE_PROTOCOLS) for e in eps):
+            return True
+    try:
+        tls = json.loads(cfg.get_json("transport/link/tls"))
+    except (zenoh.ZError, ValueError):
+        return False
+    return isinstance(tls, dict) and any(tls.get(k) or tls.get(k + "_base64") for k in _TLS_FILE_KEYS)
 
 
 def _endpoints_of(cfg: zenoh.Config, key: str) -> str:
@@ -444,7 +489,7 @@ class ZenohSink:
                 k: self.session.declare_publisher(
                     key_for(self.spacecraft, k), encoding=zenoh.Encoding.APPLICATION_JSON,
                     congestion_control=cc, express=express,
-                    priority=zenoh.Priority.DATA_LOW if k == "health" else zenoh.Priority.DATA)
+                    priority=zenoh.Priority.DATA)
                 for k in KINDS}
             self._queryable = self.session.declare_queryable(f"{KEY_PREFIX}/{self.spacecraft}/*/latest",
                                                              self._on_query)
@@ -574,8 +619,9 @@ class ZenohWatcher:
     spacecraft : str
         A spacecraft name or ``"*"`` for every estimator on the network.
     on_state, on_residual, on_health : callable(dict), optional
-        Called with the decoded payload (record fields plus ``"pub"``); a subscriber is declared
-        only for the kinds given.  Called on zenoh's threads: keep them short, hand over to a
+        Called with the decoded payload (record fields plus ``"pub"``), in the order the records
+        were published: one subscriber, on ``hil/<sc>/<kind>`` for one kind given, on ``hil/<sc>/*``
+        for several.  Called on zenoh's threads: keep them short, hand over to a
         queue.  Each payload also gets ``"rx_unix_s"`` (receive wall-clock time) in its ``pub``.
     on_alive, on_gone : callable(str), optional
         Called with the spacecraft name when its liveliness token appears / disappears
@@ -593,11 +639,22 @@ class ZenohWatcher:
         self._cond = threading.Condition()
         self._on_alive, self._on_gone = on_alive, on_gone
         self._subs: list[Any] = []
+        wanted = {kind: self._wrap(cb) for kind, cb in
+                  (("state", on_state), ("residual", on_residual), ("health", on_health)) if cb is not None}
         try:
-            for kind, cb in (("state", on_state), ("residual", on_residual), ("health", on_health)):
-                if cb is not None:
-                    self._subs.append(self.session.declare_subscriber(key_for(self.spacecraft, kind),
-                                                                      self._wrap(cb)))
+            # One subscriber for all the kinds asked for: zenoh-python runs each subscriber's callbacks
+            # on its own, so records of two subscribers can arrive in another order than published.
+            if len(wanted) == 1:
+                (kind, handler), = wanted.items()
+                self._subs.append(self.session.declare_subscriber(key_for(self.spacecraft, kind), handler))
+            elif wanted:
+                def dispatch(sample: zenoh.Sample) -> None:
+                    handler = wanted.get(str(sample.key_expr).rsplit("/", 1)[-1])
+                    if handler is not None:
+                        handler(sample)
+
+                every_kind = f"{KEY_PREFIX}/{self.spacecraft}/*"
+                self._subs.append(self.session.declare_subscriber(every_kind, dispatch))
             self._subs.append(self.session.liveliness().declare_subscriber(
                 alive_key(self.spacecraft), self._on_liveliness, history=True))
         except zenoh.ZError as exc:
