@@ -25,10 +25,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hil.estimation.tuning import resolve_filter_spec
 from hil.physics.constants import OMEGA_EARTH_RAD_S, WGS84_A_M
 from hil.physics.gravity import acceleration_itrf_m_s2, load_gravity_field
 from hil.physics.orbits import rsw_matrix
-from hil.estimation.tuning import resolve_filter_spec
 from hil.scenario import load_scenario
 
 SCEN = Path(__file__).resolve().parents[1] / "scenarios" / "paper"
