@@ -226,6 +226,20 @@ SMOOTH_ERROR_SCHEMA: dict[str, Any] = {
 }
 
 
+def _last_contiguous(history: Any) -> Any:
+    """The history's last run of contiguous predictions: when the filter was restarted (a hand-over
+    from the batch acquisition, a re-acquisition), the steps before the restart belong to a track the
+    final state does not continue, and the smoother runs over the track that ends in it."""
+    import dataclasses
+
+    steps = history.steps
+    start = 0
+    for k in range(1, len(steps)):
+        if abs(steps[k].t0_s - steps[k - 1].t1_s) > 1e-6:
+            start = k
+    return dataclasses.replace(history, steps=tuple(steps[start:])) if start else history
+
+
 def smooth_outputs(bundle: Any, truth: Any, mcap: Any, rrd: Any) -> dict[str, float]:
     """The unscented RTS smoother (:mod:`hil.estimation.smoother`) over the filter's recorded history:
     ``/smooth/state`` and, with a truth, ``/smooth/error`` into ``mcap``, the track into ``rrd`` (either
@@ -236,7 +250,7 @@ def smooth_outputs(bundle: Any, truth: Any, mcap: Any, rrd: Any) -> dict[str, fl
     from hil.io.schemas import time_ns
     from hil.physics.orbits import rsw_matrix
 
-    sm = UnscentedRTSSmoother().smooth(bundle.filter.history())
+    sm = UnscentedRTSSmoother().smooth(_last_contiguous(bundle.filter.history()))
     lay = bundle.layout
     unix = np.asarray(bundle.unix_from_t_s(sm.t_s), dtype=np.float64)
     if mcap is not None:

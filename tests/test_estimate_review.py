@@ -227,3 +227,21 @@ def test_resume_with_the_real_filter(recording: Path, tmp_path: Path) -> None:
         np.testing.assert_array_equal(y.r_j2000_m, x.r_j2000_m)
         np.testing.assert_array_equal(y.v_j2000_m_s, x.v_j2000_m_s)
     assert b.counters == p_full.counters and b.rejects == p_full.rejects  # counters carried over
+
+
+def test_smoother_takes_the_track_the_final_state_continues() -> None:
+    from types import SimpleNamespace
+
+    from hil.estimate import _last_contiguous
+    from hil.estimation.ukf import FilterHistory
+
+    def step(t0: float, t1: float) -> SimpleNamespace:
+        return SimpleNamespace(t0_s=t0, t1_s=t1)
+
+    first = tuple(step(12.0 * k, 12.0 * (k + 1)) for k in range(5))  # a pass abandoned at 60 s
+    second = tuple(step(12.0 * k, 12.0 * (k + 1)) for k in range(8))  # the restarted track, to 96 s
+    final = SimpleNamespace(t_s=96.0)
+    h = FilterHistory(steps=first + second, final=final)  # type: ignore[arg-type]
+    assert _last_contiguous(h).steps == second and _last_contiguous(h).final is final
+    whole = FilterHistory(steps=second, final=final)  # type: ignore[arg-type]
+    assert _last_contiguous(whole) is whole
