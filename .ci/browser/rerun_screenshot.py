@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -62,7 +63,8 @@ def screenshot_rrd(rrd: Path, out_png: Path, *, width: int = 1600, height: int =
     log_fh = open(log, "wb") if log is not None else subprocess.DEVNULL  # noqa: SIM115
     server = subprocess.Popen([sys.executable, "-m", "rerun", "--serve-web", "--bind", "127.0.0.1",
                                "--web-viewer-port", str(web), "--port", str(grpc), str(rrd)],
-                              stdout=log_fh, stderr=subprocess.STDOUT, env=env)
+                              stdout=log_fh, stderr=subprocess.STDOUT, env=env,
+                              start_new_session=True)  # `python -m rerun` runs the viewer binary as a child
     try:
         _wait_port(web, server, 60.0)
         _wait_port(grpc, server, 60.0)
@@ -74,12 +76,16 @@ def screenshot_rrd(rrd: Path, out_png: Path, *, width: int = 1600, height: int =
             raise RuntimeError(f"screenshot failed ({r.returncode}): {r.stdout}{r.stderr}")
         return r.returncode == 0
     finally:
-        server.terminate()
-        try:
-            server.wait(10)
-        except subprocess.TimeoutExpired:
-            server.kill()
-            server.wait()
+        for sig in (signal.SIGTERM, signal.SIGKILL):  # the launcher and the binary: the whole group
+            try:
+                os.killpg(server.pid, sig)
+            except ProcessLookupError:
+                break
+            try:
+                server.wait(10)
+                break
+            except subprocess.TimeoutExpired:
+                continue
         if log is not None:
             log_fh.close()
 
