@@ -115,6 +115,25 @@ def test_review_cli_json_and_plot(fake_run: dict[str, Any], tmp_path: Path, caps
     assert main(["review", str(tmp_path / "missing.mcap")]) == 2
 
 
+def test_review_plot_dir_writes_every_figure_and_links_them(fake_run: dict[str, Any], tmp_path: Path,
+                                                             capsys: pytest.CaptureFixture[str]) -> None:
+    import matplotlib.image as mpimg
+
+    out = tmp_path / "figs"
+    assert main(["review", str(fake_run["dir"] / "run.mcap"), "--plot", str(out)]) == 0
+    text = capsys.readouterr().out
+    names = ("errors", "residuals", "state", "ground_track")
+    for name in names:
+        png = out / f"{name}.png"
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+        assert png.resolve().as_uri() in text, name  # linked from the text output
+        img = mpimg.imread(png)
+        assert img.shape[0] > 300 and img[..., :3].std() > 0.05, name  # a drawn figure, not a blank page
+    assert main(["review", str(fake_run["dir"] / "run.mcap"), "--json", "--plot", str(out)]) == 0
+    obj = json.loads(capsys.readouterr().out)
+    assert sorted(obj["figures"]) == sorted(names)
+
+
 # ------------------------------------------------------------------------------ real recording
 SCENARIO = """
 name = "est-test-600km"
@@ -208,3 +227,21 @@ def test_resume_with_the_real_filter(recording: Path, tmp_path: Path) -> None:
         np.testing.assert_array_equal(y.r_j2000_m, x.r_j2000_m)
         np.testing.assert_array_equal(y.v_j2000_m_s, x.v_j2000_m_s)
     assert b.counters == p_full.counters and b.rejects == p_full.rejects  # counters carried over
+
+
+def test_smoother_takes_the_track_the_final_state_continues() -> None:
+    from types import SimpleNamespace
+
+    from hil.estimate import _last_contiguous
+    from hil.estimation.ukf import FilterHistory
+
+    def step(t0: float, t1: float) -> SimpleNamespace:
+        return SimpleNamespace(t0_s=t0, t1_s=t1)
+
+    first = tuple(step(12.0 * k, 12.0 * (k + 1)) for k in range(5))  # a pass abandoned at 60 s
+    second = tuple(step(12.0 * k, 12.0 * (k + 1)) for k in range(8))  # the restarted track, to 96 s
+    final = SimpleNamespace(t_s=96.0)
+    h = FilterHistory(steps=first + second, final=final)  # type: ignore[arg-type]
+    assert _last_contiguous(h).steps == second and _last_contiguous(h).final is final
+    whole = FilterHistory(steps=second, final=final)  # type: ignore[arg-type]
+    assert _last_contiguous(whole) is whole
