@@ -134,51 +134,43 @@ def draw_scenarios(n: int, seed: int, regime: str, duration_h: float = 48.0) -> 
 # --------------------------------------------------------------------------------------------------
 
 
-class _Collect:
-    """Pipeline sink: the error track, the NIS, the modes and the σ of every state."""
-
-    def __init__(self) -> None:
-        self.t_h: list[float] = []
-        self.rsw: list[Any] = []
-        self.sig3: list[Any] = []
-        self.nees: list[float] = []
-        self.sigma_t_h: list[float] = []
-        self.sigma_km: list[float] = []
-        self.nis_t_h: list[float] = []
-        self.nis: list[float] = []
-
-    def on_frame(self, rec: Any) -> None: ...
-    def on_sample(self, rec: Any) -> None: ...
-    def on_reject(self, rec: Any) -> None: ...
-    def on_truth(self, rec: Any) -> None: ...
-    def on_health(self, rec: Any) -> None: ...
-    def close(self) -> None: ...
-
-    def on_residual(self, rec: Any) -> None:
-        self.nis_t_h.append(rec.t_s / 3600.0)
-        self.nis.append(float(rec.result.nis_nominal) / max(int(rec.result.dof), 1))
-
-    def on_state(self, rec: Any) -> None:
-        self.sigma_t_h.append(rec.t_s / 3600.0)
-        self.sigma_km.append(rec.sigma_pos_m / 1000.0)
-
-    def on_error(self, rec: Any) -> None:
-        self.t_h.append(rec.t_s / 3600.0)
-        self.rsw.append(rec.rsw_km)
-        self.sig3.append(rec.sigma3_rsw_km)
-        self.nees.append(rec.nees_pos)
-
-
-def _pipeline(rec_dir: Path, scenario: Any) -> tuple[_Collect, Any]:
+def _pipeline(rec_dir: Path, scenario: Any) -> tuple[Any, Any]:
     from hil.estimation.setup import build_filter
     from hil.io.frames_source import iter_frames
     from hil.io.truth import TruthSink, TruthTable
-    from hil.pipeline import Pipeline
+    from hil.pipeline import Pipeline, Sink
+
+    class Collect(Sink):
+        """The error track, the NIS, the modes and the σ of every state."""
+
+        def __init__(self) -> None:
+            self.t_h: list[float] = []
+            self.rsw: list[Any] = []
+            self.sig3: list[Any] = []
+            self.nees: list[float] = []
+            self.sigma_t_h: list[float] = []
+            self.sigma_km: list[float] = []
+            self.nis_t_h: list[float] = []
+            self.nis: list[float] = []
+
+        def on_residual(self, rec: Any) -> None:
+            self.nis_t_h.append(rec.t_s / 3600.0)
+            self.nis.append(float(rec.result.nis_nominal) / max(int(rec.result.dof), 1))
+
+        def on_state(self, rec: Any) -> None:
+            self.sigma_t_h.append(rec.t_s / 3600.0)
+            self.sigma_km.append(rec.sigma_pos_m / 1000.0)
+
+        def on_error(self, rec: Any) -> None:
+            self.t_h.append(rec.t_s / 3600.0)
+            self.rsw.append(rec.rsw_km)
+            self.sig3.append(rec.sigma3_rsw_km)
+            self.nees.append(rec.nees_pos)
 
     bundle = build_filter(scenario)
-    col = _Collect()
-    truth = TruthSink(TruthTable.from_csv(rec_dir / "truth.csv"), [col])  # type: ignore[list-item]
-    pipe = Pipeline(bundle, scenario, [col, truth], rx_is_mission_time=True)  # type: ignore[list-item]
+    col = Collect()
+    truth = TruthSink(TruthTable.from_csv(rec_dir / "truth.csv"), [col])
+    pipe = Pipeline(bundle, scenario, [col, truth], rx_is_mission_time=True)
     pipe.run(iter_frames(rec_dir / "frames.log"))
     return col, pipe
 
@@ -189,7 +181,7 @@ def window_of(duration_h: float) -> tuple[float, float]:
     return WINDOW_H[0] * f, WINDOW_H[1] * f
 
 
-def _stats(col: _Collect, bound: _Collect, duration_h: float) -> dict[str, Any]:
+def _stats(col: Any, bound: Any, duration_h: float) -> dict[str, Any]:
     import numpy as np
 
     t = np.asarray(col.t_h)
@@ -287,17 +279,6 @@ def run_one(job: dict[str, Any]) -> dict[str, Any]:
 # --------------------------------------------------------------------------------------------------
 # summary, table, figure
 # --------------------------------------------------------------------------------------------------
-
-
-def _clean(x: Any) -> Any:
-    """JSON-safe copy: non-finite floats → None."""
-    if isinstance(x, float):
-        return x if math.isfinite(x) else None
-    if isinstance(x, dict):
-        return {k: _clean(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_clean(v) for v in x]
-    return x
 
 
 def _ratio(r: dict[str, Any]) -> float | None:
@@ -467,6 +448,7 @@ def register(subparsers: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     """Entry point of ``hil sweep`` (module docstring)."""
     from hil.campaign import run_campaign
+    from hil.io.schemas import encode_json
 
     if args.runs < 1:
         raise ConfigError(f"--runs {args.runs}: need ≥ 1", key="runs")
@@ -497,7 +479,7 @@ def run(args: argparse.Namespace) -> int:
 
     def save(i: int, r: dict[str, Any]) -> None:
         with open(partial, "a", encoding="utf-8") as fh:
-            fh.write(json.dumps(_clean(r), allow_nan=False, default=str) + "\n")
+            fh.write(encode_json(r).decode("utf-8") + "\n")
 
     t0 = time.perf_counter()
     try:
@@ -517,9 +499,8 @@ def run(args: argparse.Namespace) -> int:
            "regimes": list(regimes),
            "duration_h": args.duration_h, "wall_s": wall, "where": where, "command": cmd,
            "summary": summarize(runs), "runs": runs}
-    res = _clean(res)
-    (out / "sweep.json").write_text(json.dumps(res, indent=1, allow_nan=False, default=str) + "\n",
-                                    encoding="utf-8")
+    res = json.loads(encode_json(res))  # non-finite numbers → null (hil.io.schemas)
+    (out / "sweep.json").write_text(json.dumps(res, indent=1) + "\n", encoding="utf-8")
     md = render_markdown(res)
     (out / "sweep.md").write_text(md, encoding="utf-8")
     if not args.no_figure:
