@@ -76,6 +76,9 @@ def test_row_table_covers_every_spec6_row_with_its_numbers() -> None:
     assert _row("table4-bias50-noest").ref == "table4-bias50-est"
 
 
+#: Tables 2 and 4 start as the paper did (P0 100 km / 100 m/s, the paper's Table 3 value, no acquisition
+#: mode): the derived batch acquisition measured 20 % worse in the 20–48 h window at 600 km.
+PAPER_START = {"sigma_position_km": 100.0, "sigma_velocity_m_s": 100.0, "acquisition": False}
 #: The keys a Table 2–4 file's [filter] may set: the model, the initial error and the noise (the tuning is
 #: derived, hil.estimation.tuning).
 MINIMAL_FILTER_KEYS = {"type", "dynamics", "field_model", "estimate_bias", "initial_position_error_km",
@@ -94,10 +97,13 @@ def _common(sc: Scenario, *, dt_s: float = 30.0, noise: float = 20.0, L: int = 1
     assert sc.orbit.eccentricity_value == 0.0
     assert (sc.orbit.raan_deg, sc.orbit.arg_perigee_deg, sc.orbit.true_anomaly_deg) == (0.0, 0.0, 0.0)
     assert f.initial_velocity_error_m_s == (0.0, 0.0, 0.0)
-    if minimal:  # Tables 2–4: no tuning key at all; the derived preset fills them
+    if minimal:  # Tables 2–4: the derived preset fills the tuning; Tables 2 and 4 keep the paper's start
         written = tomllib.loads((ROOT / "scenarios" / "paper" / f"{sc.name}.toml").read_text())["filter"]
-        assert set(written) <= MINIMAL_FILTER_KEYS, (sc.name, set(written) - MINIMAL_FILTER_KEYS)
+        allowed = MINIMAL_FILTER_KEYS | (set(PAPER_START) if not sc.name.startswith("table3-") else set())
+        assert set(written) <= allowed, (sc.name, set(written) - allowed)
         assert f.tuning == "derived"
+        if not sc.name.startswith("table3-"):
+            assert all(getattr(f, k) == v for k, v in PAPER_START.items()), sc.name
     else:  # Table 5: the paper's own tuning, every key literal
         assert f.tuning == "paper" and (f.alpha, f.beta, f.kappa) == (1.0, 2.0, "3-L")
         assert f.process_noise_bstar == 1e-5 and f.sigma_bstar == 0.001
