@@ -406,6 +406,11 @@ def draw_figure(res: dict[str, Any], path: Path) -> None:
             a1.plot(xs, [f * v for v in xs], color="0.3", ls=ls, lw=0.8, label=f"{f:g}× bound")
     a1.set_xscale("log")
     a1.set_yscale("log")
+    from matplotlib.ticker import NullFormatter, ScalarFormatter
+
+    for axis in (a1.xaxis, a1.yaxis):
+        axis.set_major_formatter(ScalarFormatter())
+        axis.set_minor_formatter(NullFormatter())
     a1.set_xlabel("information bound σ_pos, km (20–48 h mean)")
     a1.set_ylabel("average RSS error, km (20–48 h)")
     a1.legend(fontsize=8)
