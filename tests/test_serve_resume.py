@@ -89,6 +89,8 @@ def _in_write_order(mcap: Path) -> list[tuple[str, dict[str, Any], int]]:
     out = []
     with open(mcap, "rb") as fh:
         for _schema, channel, message in NonSeekingReader(fh).iter_messages(log_time_order=False):
+            if channel.message_encoding != "json":  # the Foxglove channels are protobuf
+                continue
             out.append((channel.topic, json.loads(message.data), int(message.log_time)))
     return out
 

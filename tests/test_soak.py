@@ -22,6 +22,7 @@ one ``/estimate/state`` and one ``/estimate/residual`` per sample in the MCAP, t
 
 from __future__ import annotations
 
+import dataclasses
 import gc
 import os
 import tracemalloc
@@ -110,6 +111,10 @@ def soak(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     work = tmp_path_factory.mktemp("soak")
     arc = _arc(work / "arc", N_SAMPLES)
     scenario = load_scenario(arc / "scenario.toml")
+    if not FULL:  # the batch acquisition's one-off arc buffer (2 revolutions) would fall inside the short
+        # run's measured span; the steady state is what this holds (the full soak includes the batch)
+        scenario = dataclasses.replace(scenario, filter=dataclasses.replace(scenario.filter,
+                                                                            acquisition_method="ukf"))
     bundle = build_filter(scenario)
     bundle.env_cache.max_entries = CACHE_ENTRIES
     mcap = McapSink(work / "run.mcap", metadata={"scenario": scenario.name, "command": "test_soak"})

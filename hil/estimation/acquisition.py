@@ -174,7 +174,7 @@ class ModeController:
                             np.asarray(st.P), start_sigma_m=0.5 * sigma0)
         self.last_batch = sol
         if sol.chi2_dof <= self.fs.acquisition_chi2_max:
-            self._handover(sol)
+            self._handover(sol, [s.t_s for s in samples])
             sig_km = math.sqrt(float(np.trace(sol.P0[:3, :3]))) / 1e3
             ev = ModeEvent("handover", float(t_now), f"batch χ²/dof {sol.chi2_dof:.2f} over {sol.n_samples} "
                                                       f"samples, σ_pos {sig_km:.2f} km")
@@ -191,18 +191,20 @@ class ModeController:
         self.events.append(ev)
         return ev
 
-    def _handover(self, sol: BatchSolution) -> None:
+    def _handover(self, sol: BatchSolution, sample_times_s: list[float]) -> None:
         """Restart the filter from the fit: its state and covariance at the arc's start, propagated by the
-        filter's own prediction (dynamics and process noise) to the present.  The fit already holds the
-        information of every buffered sample, so they are not filtered again."""
+        filter's own prediction (dynamics and process noise) to the present, interval by interval at the
+        buffered sample times (the cadence the filter's noise and caches are made for).  The fit already
+        holds the information of every buffered sample, so they are not filtered again."""
         f = self.filter
         now = f.state
         P = np.array(sol.P0, dtype=np.float64)
         k = np.arange(6)
         P[np.ix_(k, k)] *= HANDOVER_INFLATION
         f.set_state(FilterState(sol.t0_s, sol.x0, P, now.n_updates, now.n_rejected, 0, now.step_detector))
-        if now.t_s > sol.t0_s:
-            f.predict(now.t_s)
+        for t in [*sample_times_s, now.t_s]:
+            if t > f.t_s:
+                f.predict(t)
         self.handed_over = True
         self.apply()
         if self.monitor is not None:
