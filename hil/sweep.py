@@ -1,7 +1,7 @@
 """``hil sweep``: the default filter on random LEO orbits, judged against its own information bound.
 
     hil sweep --runs N --seed S [--regime paper|realistic|both] [--duration-h H]
-              [--jobs J | --scheduler ADDRESS] --out DIR [--work DIR] [--no-figure]
+              [--jobs J | --scheduler ADDRESS] --out DIR [--work DIR] [--no-figure] [--resume]
 
 From the seed, :func:`draw_scenarios` draws N orbits over the envelope the defaults are meant for: perigee
 350–1500 km, e 0–0.02, inclination 0–180°, RAAN, argument of perigee and anomaly uniform, epochs 1998–2000
@@ -25,13 +25,15 @@ it.)
 Per run (``DIR/sweep.json`` ``runs``): the orbit and initial error; ``converged`` (RSS below 5 km for
 good by 12 h: ``good_from_h`` ≤ 12); over the window (20–48 h of a 48 h arc; the same fractions of a
 shorter one) ``rss_mean_km``, ``rss_max_km``, ``bound_sigma_km`` (the bound run's mean √trace P_rr),
+``bound_sigma_at_converged_by_km`` (its √trace P_rr at 12 h: where three times it exceeds 5 km, even the
+bound does not promise convergence; the summary counts those runs apart),
 ``coverage`` [R, A, C] (fraction of states whose error is inside ±3σ on that axis), ``nis_mean``,
 ``nees_pos_mean``; the mode counts and events; ``worker``.  ``summary``: per regime, the done criteria
 of the robust-defaults work (all converge; per-axis coverage ≥ 0.9 in ≥ 95 % of runs; median of
 ``rss_mean_km / bound_sigma_km`` ≤ 1.3 and none above 3), and inclinations below 20° apart.
 ``DIR/sweep.md`` is the table, ``DIR/sweep.png`` the figure (error against bound; coverage).
 ``DIR/runs.jsonl`` gets each run as it finishes; Ctrl-C stops the sweep and writes the three files for the
-runs done so far.
+runs done so far; ``--resume`` keeps the finished runs of the same plan and runs the rest.
 """
 
 from __future__ import annotations
@@ -199,6 +201,8 @@ def _stats(col: Any, bound: Any, duration_h: float) -> dict[str, Any]:
         good_from = math.inf
     bt, bs = np.asarray(bound.sigma_t_h), np.asarray(bound.sigma_km)
     bw = (bt >= w0) & (bt <= w1)
+    by_h = CONVERGED_BY_H * duration_h / 48.0
+    b_at = bs[bt >= by_h]
     nt, nis = np.asarray(col.nis_t_h), np.asarray(col.nis)
     nw = (nt >= w0) & (nt <= w1) & np.isfinite(nis)
     cov = (np.abs(rsw[w]) <= s3[w]).mean(axis=0) if w.any() else np.full(3, math.nan)
@@ -212,6 +216,7 @@ def _stats(col: Any, bound: Any, duration_h: float) -> dict[str, Any]:
         "rsw_rms_km": [float(x) for x in np.sqrt(np.mean(rsw[w] ** 2, axis=0))] if w.any() else None,
         "sigma3_mean_km": [float(x) for x in np.mean(s3[w], axis=0)] if w.any() else None,
         "bound_sigma_km": float(np.mean(bs[bw])) if bw.any() else None,
+        "bound_sigma_at_converged_by_km": float(b_at[0]) if b_at.size else None,
         "coverage": [float(x) for x in cov],
         "nis_mean": float(np.mean(nis[nw])) if nw.any() else None,
         "nees_pos_mean": float(np.mean(nees[np.isfinite(nees)])) if np.isfinite(nees).any() else None,
@@ -292,12 +297,17 @@ def _group(runs: list[dict[str, Any]]) -> dict[str, Any]:
     n = len(runs)
     ok = [r for r in runs if not r.get("error")]
     conv = sum(1 for r in runs if r.get("converged"))
+    # Runs whose information bound allows the convergence criterion at 3σ: the bound run's RSS σ at the
+    # convergence deadline is below CONVERGED_KM / 3 (no process noise, so it only falls afterwards).
+    reach = [r for r in ok if (r.get("bound_sigma_at_converged_by_km") or math.inf) * 3.0 <= CONVERGED_KM]
     cov_ok = sum(1 for r in ok if r.get("coverage") and min(r["coverage"]) >= 0.9)
     ratios = [x for x in (_ratio(r) for r in ok) if x is not None]
     means = [r["rss_mean_km"] for r in ok if r.get("rss_mean_km") is not None]
     return {
         "n": n, "errors": n - len(ok), "converged": conv, "converged_fraction": conv / n if n else None,
         "coverage_ok": cov_ok, "coverage_ok_fraction": cov_ok / n if n else None,
+        "bound_allows_convergence": len(reach),
+        "converged_where_bound_allows": sum(1 for r in reach if r.get("converged")),
         "ratio_median": float(np.median(ratios)) if ratios else None,
         "ratio_max": float(np.max(ratios)) if ratios else None,
         "ratio_over_3": sum(1 for x in ratios if x > 3.0),
@@ -340,15 +350,18 @@ def render_markdown(res: dict[str, Any]) -> str:
         what += f" of {planned} planned (interrupted)"
     lines = [f"# hil sweep: {what}, seed {res['seed']}, {res['duration_h']:g} h",
              "", f"Command: `{res['command']}`; wall {res['wall_s'] / 60.0:.1f} min on {res['where']}.", "",
-             "| regime | runs | converged (≤ 12 h) | per-axis 3σ coverage ≥ 90 % | median avg/bound "
+             "| regime | runs | converged (≤ 12 h) | bound allows it | converged of those "
+             "| per-axis 3σ coverage ≥ 90 % | median avg/bound "
              "| max avg/bound | > 3 | median avg RSS km | losses |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for regime, g in res["summary"].items():
         for label, gg in ((regime, g), (f"{regime}, i < 20°", g["low_inclination"])):
             if not gg["n"]:
                 continue
             conv = _f(100 * gg["converged_fraction"], ".0f")
             lines.append(f"| {label} | {gg['n']} | {gg['converged']} ({conv} %) "
+                         f"| {gg.get('bound_allows_convergence', '—')} "
+                         f"| {gg.get('converged_where_bound_allows', '—')} "
                          f"| {gg['coverage_ok']} ({_f(100 * gg['coverage_ok_fraction'], '.0f')} %) "
                          f"| {_f(gg['ratio_median'])} | {_f(gg['ratio_max'])} | {gg['ratio_over_3']} "
                          f"| {_f(gg['rss_mean_median_km'])} | {gg['n_lost']} |")
@@ -356,14 +369,14 @@ def render_markdown(res: dict[str, Any]) -> str:
         f"{regime}: " + ", ".join(f"{k} {'pass' if v else 'FAIL'}" for k, v in g["verdicts"].items())
         for regime, g in res["summary"].items()), "",
         "| # | regime | h_p km | e | i ° | Δt s | noise nT | bias | |δr| km | |δv| m/s | conv | good from h "
-        "| avg km | max km | bound σ km | avg/bound | cov R/A/C | NIS | losses |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        "| avg km | max km | bound σ km | bound σ at 12 h km | avg/bound | cov R/A/C | NIS | losses |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in res["runs"]:
         o = r["orbit"]
         dr = math.sqrt(sum(x * x for x in r["initial_position_error_km"]))
         dv = math.sqrt(sum(x * x for x in r["initial_velocity_error_m_s"]))
         if r.get("error"):
-            lines.append(f"| {r['index']} | {r['regime']} | {o['perigee_altitude_km']:.0f} | | | | | | | "
+            lines.append(f"| {r['index']} | {r['regime']} | {o['perigee_altitude_km']:.0f} | | | | | | | | "
                          f"| ERROR {r['error'][:80]} |")
             continue
         cov = "/".join(_f(100 * c, ".0f") for c in r["coverage"])
@@ -372,7 +385,8 @@ def render_markdown(res: dict[str, Any]) -> str:
                      f"| {o['inclination_deg']:.1f} | {r['sample_interval_s']:g} | {r['noise_nT']:g} "
                      f"| {r['estimate_bias']} | {dr:.0f} | {dv:.0f} | {'yes' if r['converged'] else 'NO'} "
                      f"| {_f(r['good_from_h'], '.1f')} | {_f(r['rss_mean_km'])} | {_f(r['rss_max_km'])} "
-                     f"| {_f(r['bound_sigma_km'])} | {_f(_ratio(r))} | {cov} | {_f(r['nis_mean'])} "
+                     f"| {_f(r['bound_sigma_km'])} | {_f(r.get('bound_sigma_at_converged_by_km'))} "
+                     f"| {_f(_ratio(r))} | {cov} | {_f(r['nis_mean'])} "
                      f"| {r.get('n_lost', 0)} |")
     return "\n".join(lines) + "\n"
 
@@ -447,7 +461,32 @@ def register(subparsers: Any) -> None:
     p.add_argument("--work", type=Path, default=None,
                    help="work directory for the recordings (default: a temporary directory)")
     p.add_argument("--no-figure", action="store_true", help="do not draw sweep.png")
+    p.add_argument("--resume", action="store_true",
+                   help="keep the runs already in DIR/runs.jsonl (same seed, regime and arc) and run the rest")
     p.set_defaults(func=run)
+
+
+def _resumable(path: Path, jobs: list[dict[str, Any]], duration_h: float) -> dict[str, dict[str, Any]]:
+    """Runs of ``path`` (``runs.jsonl``) that belong to ``jobs``: same name (seed, regime, index), epoch,
+    cadence and window; runs that ended in an error are run again."""
+    if not path.is_file():
+        return {}
+    planned = {j["scenario"]["name"]: j["scenario"] for j in jobs}
+    window = list(window_of(duration_h))
+    kept: dict[str, dict[str, Any]] = {}
+    for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            r = json.loads(line)
+        except json.JSONDecodeError as exc:
+            raise DataError(f"{path}:{n}: not a JSON line ({exc.msg})") from exc
+        sc = planned.get(r.get("name"))
+        if (sc is None or r.get("error") or r.get("window_h") != window
+                or r.get("sample_interval_s") != sc["sample_interval_s"] or r.get("orbit") != sc["orbit"]):
+            continue
+        kept[r["name"]] = r
+    return kept
 
 
 def run(args: argparse.Namespace) -> int:
@@ -480,7 +519,12 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     partial = out / "runs.jsonl"  # one line per finished run, as it finishes
-    partial.write_text("", encoding="utf-8")
+    kept = _resumable(partial, jobs, args.duration_h) if getattr(args, "resume", False) else {}
+    partial.write_text("".join(encode_json(r).decode("utf-8") + "\n" for r in kept.values()),
+                       encoding="utf-8")
+    if kept:
+        print(f"hil sweep: resuming, {len(kept)} of {len(jobs)} runs kept from {partial}", file=sys.stderr)
+    todo = [j for j in jobs if j["scenario"]["name"] not in kept]
 
     def save(i: int, r: dict[str, Any]) -> None:
         with open(partial, "a", encoding="utf-8") as fh:
@@ -488,12 +532,14 @@ def run(args: argparse.Namespace) -> int:
 
     t0 = time.perf_counter()
     try:
-        done = run_campaign(run_one, jobs, jobs=args.jobs, scheduler=args.scheduler, label="hil sweep",
-                            describe=describe, on_result=save)
+        done = list(kept.values())
+        if todo:
+            done += run_campaign(run_one, todo, jobs=args.jobs, scheduler=args.scheduler, label="hil sweep",
+                                 describe=describe, on_result=save)
     finally:
         if work_tmp is not None:
             shutil.rmtree(work_tmp, ignore_errors=True)
-    runs = [r for r in done if r is not None]
+    runs = sorted((r for r in done if r is not None), key=lambda r: (regimes.index(r["regime"]), r["index"]))
     if not runs:
         raise DataError("hil sweep: no run finished")
     wall = time.perf_counter() - t0

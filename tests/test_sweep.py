@@ -13,7 +13,7 @@ import pytest
 
 from hil.cli import main
 from hil.scenario import parse_scenario
-from hil.sweep import REGIME_FIELD, REGIME_YEARS, draw_scenarios, summarize
+from hil.sweep import REGIME_FIELD, REGIME_YEARS, _resumable, draw_scenarios, summarize
 
 
 def test_draw_covers_the_envelope_and_is_reproducible() -> None:
@@ -58,6 +58,29 @@ def test_summary_applies_the_done_criteria() -> None:
     assert s["verdicts"] == {"all_converge": False, "coverage_95pct": False, "ratio_median_le_1.3": True,
                              "ratio_none_over_3": False}
     assert s["low_inclination"]["n"] == 1  # i = 10°
+    # the bound's σ at 12 h decides whether the criterion is reachable at 3σ
+    runs[1]["bound_sigma_at_converged_by_km"] = 2.0  # 3σ = 6 km > 5 km: not reachable
+    runs[0]["bound_sigma_at_converged_by_km"] = runs[2]["bound_sigma_at_converged_by_km"] = 1.0
+    s = summarize(runs)["paper"]
+    assert s["bound_allows_convergence"] == 2 and s["converged_where_bound_allows"] == 1
+
+
+def test_resume_keeps_only_runs_of_the_same_plan(tmp_path: Path) -> None:
+    jobs = [{"index": k, "regime": "paper", "scenario": sc, "work": str(tmp_path)}
+            for k, sc in enumerate(draw_scenarios(3, 4, "paper"))]
+    other = draw_scenarios(1, 5, "paper")[0]  # another seed: another name
+
+    def entry(sc: dict[str, Any], **kw: Any) -> dict[str, Any]:
+        return {"name": sc["name"], "regime": "paper", "index": 0, "orbit": sc["orbit"],
+                "sample_interval_s": sc["sample_interval_s"], "window_h": [20.0, 48.0], **kw}
+
+    lines = [entry(jobs[0]["scenario"]), entry(jobs[1]["scenario"], error="DataError: x"),
+             entry(jobs[2]["scenario"], window_h=[10.0, 24.0]), entry(other)]
+    path = tmp_path / "runs.jsonl"
+    path.write_text("".join(json.dumps(x) + "\n" for x in lines), encoding="utf-8")
+    kept = _resumable(path, jobs, 48.0)
+    assert list(kept) == [jobs[0]["scenario"]["name"]]  # the errored, other-arc and other-seed runs go
+    assert _resumable(tmp_path / "absent.jsonl", jobs, 48.0) == {}
 
 
 def _strip(res: dict[str, Any]) -> list[dict[str, Any]]:
