@@ -462,7 +462,7 @@ def register(subparsers: Any) -> None:
                    help="work directory for the recordings (default: a temporary directory)")
     p.add_argument("--no-figure", action="store_true", help="do not draw sweep.png")
     p.add_argument("--resume", action="store_true",
-                   help="keep the runs already in DIR/runs.jsonl (same seed, regime and arc) and run the rest")
+                   help="keep the finished runs in DIR/runs.jsonl (same seed, regime, arc); run the rest")
     p.set_defaults(func=run)
 
 
@@ -505,7 +505,7 @@ def run(args: argparse.Namespace) -> int:
         work = Path(work_tmp)
     else:
         work = Path(args.work)
-    jobs = [{"index": k, "regime": regime, "scenario": sc, "work": str(work)}
+    jobs: list[dict[str, Any]] = [{"index": k, "regime": regime, "scenario": sc, "work": str(work)}
             for regime in regimes
             for k, sc in enumerate(draw_scenarios(args.runs, args.seed, regime, args.duration_h))]
 
@@ -532,7 +532,7 @@ def run(args: argparse.Namespace) -> int:
 
     t0 = time.perf_counter()
     try:
-        done = list(kept.values())
+        done: list[dict[str, Any] | None] = list(kept.values())
         if todo:
             done += run_campaign(run_one, todo, jobs=args.jobs, scheduler=args.scheduler, label="hil sweep",
                                  describe=describe, on_result=save)
