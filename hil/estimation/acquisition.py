@@ -31,8 +31,11 @@ HANDOVER_INFLATION = 4.0
 REACQUIRE_SIGMA_M = 1.0e6
 #: A prior σ_pos from which a failed single-start fit is repeated from several starting points, m.
 MULTI_START_MIN_SIGMA_M = 50e3
-#: The arc may grow to this multiple of ``acquisition_arc_h`` before it restarts.
+#: The arc may grow to this multiple of ``acquisition_arc_h`` before it restarts …
 ARC_GROWTH = 2.0
+#: … in steps of this fraction of ``acquisition_arc_h``: a rejected fit is tried again only after the arc
+#: has grown by that much (a fit per sample would cost one batch solution per sample).
+ARC_STAGE = 0.25
 
 
 @dataclass(frozen=True, slots=True)
@@ -74,6 +77,7 @@ class ModeController:
         self.n_below = 0
         self.t_start_s = float(f.t_s)
         self.arc_start: FilterState = f.state
+        self.next_try_s = -math.inf  # filter time of the next batch attempt after a rejected one
         self.buffer: list[tuple[float, list[float], list[float] | None, float]] = []
         self.events: list[ModeEvent] = []
         self.last_batch: BatchSolution | None = None
@@ -129,7 +133,7 @@ class ModeController:
         if self.method == "batch" and not self.handed_over:
             self.buffer.append((float(t_s), [float(v) for v in y],
                                 None if q is None else [float(v) for v in q], self._r_nT2()))
-            if t_s - self.arc_start.t_s >= self.arc_s:
+            if t_s - self.arc_start.t_s >= self.arc_s and t_s >= self.next_try_s:
                 event = self._try_batch(t_s)
                 sigma_pos_m = math.sqrt(max(float(np.trace(np.asarray(f.P)[self._rs, self._rs])), 0.0))
         mode = self.mode
@@ -183,9 +187,11 @@ class ModeController:
             self.arc_start = self._inflated(f.state)
             self.filter.set_state(self.arc_start)
             self.buffer = []
+            self.next_try_s = -math.inf
             ev = ModeEvent("arc_restart", float(t_now), f"batch χ²/dof {sol.chi2_dof:.2f} > "
                                                          f"{self.fs.acquisition_chi2_max:g}; arc restarted")
         else:
+            self.next_try_s = float(t_now) + ARC_STAGE * self.arc_s
             ev = ModeEvent("batch_rejected", float(t_now), f"batch χ²/dof {sol.chi2_dof:.2f} > "
                                                             f"{self.fs.acquisition_chi2_max:g}; arc extended")
         self.events.append(ev)
@@ -233,6 +239,7 @@ class ModeController:
         f.set_state(new)
         self.arc_start = new
         self.buffer = []
+        self.next_try_s = -math.inf
         self.handed_over = False
         self.n_below = 0
         self.t_start_s = float(t_s)
@@ -248,6 +255,7 @@ class ModeController:
     def to_dict(self) -> dict[str, Any]:
         return {"mode": self.mode, "handed_over": self.handed_over, "n_below": self.n_below,
                 "t_start_s": self.t_start_s, "arc_start": self.arc_start.to_dict(), "buffer": self.buffer,
+                "next_try_s": self.next_try_s if math.isfinite(self.next_try_s) else None,
                 "events": [e.to_dict() for e in self.events],
                 "monitor": None if self.monitor is None else self.monitor.to_dict()}
 
@@ -257,6 +265,8 @@ class ModeController:
         self.n_below = int(d["n_below"])
         self.t_start_s = float(d["t_start_s"])
         self.arc_start = FilterState.from_dict(d["arc_start"])
+        nxt = d.get("next_try_s")
+        self.next_try_s = -math.inf if nxt is None else float(nxt)
         self.buffer = [(float(t), [float(v) for v in y], None if q is None else [float(v) for v in q],
                         float(r)) for t, y, q, r in d["buffer"]]
         self.events = [ModeEvent(str(e["kind"]), float(e["t_s"]), str(e["detail"])) for e in d["events"]]
