@@ -71,7 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _default_interface() -> str:
-    """socketcan when vcan0 exists and is up, else udp_multicast (SPEC §4)."""
+    """socketcan when vcan0 exists and is up, else udp_multicast (docs/guide/socketcan.md)."""
     state = Path("/sys/class/net/vcan0/operstate")
     try:
         up = state.read_text().strip() in ("up", "unknown")

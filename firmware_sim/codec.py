@@ -2,7 +2,7 @@
 
 The device (``firmware_sim``) encodes each :class:`MagSample` into five classic 8-byte CAN frames
 with 11-bit IDs; the receiver (``hil``) feeds frames one by one into a :class:`SampleAssembler`,
-which returns completed samples and :class:`Reject` records (SPEC §8: every bad input counted,
+which returns completed samples and :class:`Reject` records (docs/guide/can.md: every bad input counted,
 never an exception, never silently passed on).  The interface definition is ``magnav.dbc`` next
 to this file; the codec does not run cantools per frame (too slow for ≥ 2,000 frames/s with the
 rest of the service) but uses integer bit operations on the layout in :data:`FRAMES`, which
@@ -447,7 +447,7 @@ def decode_frames(frames: Sequence[bytes]) -> MagSample:
 
 
 class RejectReason(enum.StrEnum):
-    """Why a frame or a sample was rejected (SPEC §8). The value is the stable string code."""
+    """Why a frame or a sample was rejected (docs/guide/can.md). The value is the stable string code."""
 
     WRONG_DLC = "wrong_dlc"                    #: frame DLC / data length ≠ 8
     UNKNOWN_ID = "unknown_id"                  #: arbitration ID not one of ours (or extended)

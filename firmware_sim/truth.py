@@ -1,4 +1,5 @@
-"""The truth orbit of a scenario: SPEC §2's truth column, integrated with DOP853 at tight tolerances.
+"""The truth orbit of a scenario: the truth column of docs/design.md, integrated with DOP853 at tight
+tolerances.
 
 Force model (``[truth]`` of the scenario, :func:`hil.physics.forces.truth_force_model`)::
 

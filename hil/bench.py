@@ -1,4 +1,5 @@
-"""``hil bench``: the benchmarks of SPEC §7, every figure measured in the same run as its peer.
+"""``hil bench``: the benchmarks of docs/reference/benchmarks.md, every figure measured in the same run as
+its peer.
 
     hil bench [--json] [--quick] [--recording DIR] [--out DIR] [--no-service] [--samples N] [--repeats K]
 
@@ -52,7 +53,8 @@ What is measured (all on the shipped recording ``recordings/magsat-1980-02-02``,
   The front end runs in the bench process: the recording's frames paced as
   :func:`firmware_sim.player.play` paces them (target time T₀ + (t_k − t_first)/speed, frames of one
   target back to back) and sent with python-can on the same group and port.  (``firmware-sim play``
-  cannot select a private port, and ``hil`` must not import ``firmware_sim.player``: SPEC §9 rule 2,
+  cannot select a private port, and ``hil`` must not import ``firmware_sim.player``: docs/design.md, layer
+  rule 2,
   ``tests/test_layers.py``.)  *Throughput*: a fresh service per step, steps at increasing target
   frame rates (about 4 s of frames each, stopping after the first step that loses frames); frames
   lost = frames sent − ``counters.frames`` of the service's final ``/health`` record in its MCAP.
@@ -109,13 +111,13 @@ __all__ = [
     "service_bench",
 ]
 
-#: Keys every ``hil bench --json`` object has (SPEC §7).
+#: Keys every ``hil bench --json`` object has (docs/reference/benchmarks.md).
 BENCH_KEYS: tuple[str, ...] = (
     "ukf_update_us", "ekf_update_us", "ukf_over_ekf", "filterpy_ukf_update_us", "speedup_vs_filterpy",
     "estimate_48h_12s_s", "service_frames_per_s", "service_frames_lost", "latency_p50_ms", "latency_p99_ms",
     "estimate_48h_12s_pipeline_s",
 )
-#: Targets (README / issue 7): a target is met when the measured value is on the right side of it.
+#: Targets (docs/reference/benchmarks.md): a target is met when the measured value is on the right side of it.
 TARGETS: dict[str, tuple[str, float]] = {
     "ukf_update_us": ("<=", 60.0),
     "ukf_over_ekf": ("<=", 1.2),
@@ -666,7 +668,8 @@ def service_bench(rec_dir: str | Path, work_dir: str | Path, *, rates_fps: Seque
 def run_bench(rec_dir: str | Path | None = None, *, quick: bool = False, service: bool = True,
               work_dir: str | Path | None = None, n_samples: int | None = None, repeats: int | None = None,
               progress: TextIO | None = None) -> dict[str, Any]:
-    """Everything of SPEC §7 in one run; returns the ``--json`` object (:data:`BENCH_KEYS` always present,
+    """Everything of docs/reference/benchmarks.md in one run; returns the ``--json`` object
+    (:data:`BENCH_KEYS` always present,
     ``None`` where a figure could not be measured, with the reason in ``notes``)."""
     d = Path(rec_dir) if rec_dir is not None else default_recording()
     result: dict[str, Any] = dict.fromkeys(BENCH_KEYS)

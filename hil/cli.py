@@ -5,7 +5,7 @@ sets ``func`` to a ``run(args) -> int``.  Command modules keep heavy imports (nu
 rerun, mcap) inside ``run`` so ``hil --help`` stays fast.
 
 Exit codes: 0 success; 1 a runtime failure (:class:`~hil.errors.HilError`); 2 a bad scenario, config
-or command line (:class:`~hil.errors.ConfigError`, SPEC §8); 130 interrupted.
+or command line (:class:`~hil.errors.ConfigError`, docs/guide/service.md); 130 interrupted.
 """
 
 from __future__ import annotations

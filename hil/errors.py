@@ -1,7 +1,7 @@
 """A small error family: one root, one subclass per kind of failure.
 
 Messages say what is wrong and how to fix it.  Command-line entry points map
-:class:`ConfigError` to exit code 2 (SPEC §8).
+:class:`ConfigError` to exit code 2 (docs/guide/service.md).
 """
 
 from __future__ import annotations

@@ -13,7 +13,8 @@ entities ``smooth/rss_km``, ``error/{axis}/smoothed_km``.
 
 Reads ``DIR/scenario.toml`` (or ``--scenario``), ``DIR/frames.log`` and, unless ``--no-truth``,
 ``DIR/truth.csv`` when present; builds the scenario's filter (:func:`hil.estimation.setup.build_filter`)
-and runs the same :class:`hil.pipeline.Pipeline` that ``hil serve`` runs live (SPEC §9 rule 4), with
+and runs the same :class:`hil.pipeline.Pipeline` that ``hil serve`` runs live (docs/design.md, layer rule 4),
+with
 the MCAP and Rerun sinks and, with a truth, the output-side error comparison.
 
 Outputs: ``run.mcap`` and ``run.rrd`` in ``--out`` (default: the recording directory itself, next to

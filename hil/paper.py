@@ -7,22 +7,24 @@
 
 What one row is
 ---------------
-A row of SPEC §6 (:data:`ROWS`) names a scenario file in ``scenarios/paper/`` and the paper's numbers.
+A row of docs/paper/README.md (:data:`ROWS`) names a scenario file in ``scenarios/paper/`` and the paper's
+numbers.
 For every seed (``sensor.seed``) and every regime — *paper* (filter field IGRF9 against the truth's
 IGRF10: the field-model error the paper most likely had, i.e. almost none) and *realistic* (IGRF8, the
-preliminary IGRF 2000 an onboard filter would really have flown with; SPEC §2) and *consider* (the
+preliminary IGRF 2000 an onboard filter would really have flown with; docs/design.md) and *consider* (the
 realistic filter with Schmidt consider parameters on the degree-1–2 Gauss coefficients, σ 3 nT each,
 :data:`REGIME_OVERRIDES`: what this project adds so that the covariance owns up to the field error) — it
 
 1. makes the recording with ``firmware-sim generate`` (a *subprocess*: the truth models of
-   ``firmware_sim`` are never imported into ``hil``, SPEC §9 rule 2).  The recording depends on the
+   ``firmware_sim`` are never imported into ``hil``, docs/design.md, layer rule 2).  The recording depends on
+   the
    truth and sensor sections and the seed only, so the UKF and EKF rows of Table 5, the two bias rows
    of Table 4 and both regimes share one recording per seed (:func:`recording_key`); it is deleted when
    the job that made it is done;
 2. runs :func:`hil.estimate.estimate` — the service's own pipeline — with an MCAP output and a
    :class:`TrackSink` that keeps the error track in memory;
 3. takes the statistics of :func:`hil.review.review_stats` (the same numbers as ``hil review``) over
-   the window 20–48 h (SPEC §4, §6), and where the paper used another window (Table 4: "excluding the
+   the window 20–48 h (docs/paper/README.md), and where the paper used another window (Table 4: "excluding the
    first 5 h"; Table 3, i = 0: "first 30 h") also over that one (``paper_window``, reported, not judged).
 
 Averages over seeds are reported as mean and [min–max]; the ratio is ours (mean) / paper.
@@ -38,8 +40,8 @@ Verdict (:func:`verdict`, the done criteria)
   12 s, ≤ 3 km at 60 s).  The 12 s recording ``recordings/magsat-1980-02-02`` (seed 1980) is the
   headline; with ``--seeds`` it is regenerated with those seeds too.  The 60 s variant keeps every
   5th sample (re-encoded with consecutive counters, as a 60 s sensor would send them) and sets
-  ``acquisition_underweight = 2.0`` for both filters (the recording's 12 s setting is 10; SPEC §2 saw
-  underweighting harmful at 60 s for its UKF.  Measured here on the recording at 60 s: the UKF is
+  ``acquisition_underweight = 2.0`` for both filters (the recording's 12 s setting is 10; an earlier prototype
+  saw underweighting harmful at 60 s for its UKF.  Measured here on the recording at 60 s: the UKF is
   insensitive to it, max 24–36 h 5.05 / 5.00 / 5.04 km for f = 1 / 2 / 3, while the EKF diverges with
   f = 1 (10⁴ km) and converges with f = 2–5 (max 5.1–5.4 km); f = 2 keeps one tuning for both).
 * Realistic-regime rows are reported, never judged (the paper has no such numbers).
@@ -123,12 +125,12 @@ __all__ = [
 ]
 
 # --------------------------------------------------------------------------------------------------
-# the paper's numbers (SPEC §6; Tables 2–5 and §III.E of the paper)
+# the paper's numbers (docs/paper/README.md; Tables 2–5 and §III.E of the paper)
 # --------------------------------------------------------------------------------------------------
 
 #: Statistics window of every §6 row, h since the epoch (the paper's "nontransient state").
 WINDOW_H = (20.0, 48.0)
-#: Window of the MAGSAT maxima (paper: "remained around 2 km after 1 day"; SPEC: 24–36 h).
+#: Window of the MAGSAT maxima (paper: "remained around 2 km after 1 day"; docs/paper/README.md: 24–36 h).
 MAGSAT_WINDOW_H = (24.0, 36.0)
 #: Arc length of ``--quick`` runs, h.
 QUICK_DURATION_H = 2.0
@@ -142,9 +144,9 @@ BIAS_FACTOR = 3.0
 MAGSAT_ACQUIRE_H = 12.0
 #: Smoother target: smoothed average RSS at most this fraction of the filter's.
 SMOOTHER_TARGET = 0.5
-#: Filter field model per regime for the 2000-epoch scenarios (SPEC §2).
+#: Filter field model per regime for the 2000-epoch scenarios (docs/design.md).
 REGIME_FIELD = {"paper": "IGRF9", "realistic": "IGRF8", "consider": "IGRF8"}
-#: ``[filter]`` keys a regime sets on top of the row's (the consider regime: SPEC §2's Schmidt consider
+#: ``[filter]`` keys a regime sets on top of the row's (the consider regime: the Schmidt consider
 #: filter on the degree-1–2 Gauss coefficients, a-priori σ 3 nT, from the start).
 REGIME_OVERRIDES: dict[str, tuple[tuple[str, Any], ...]] = {
     "consider": (("consider_field_degree", 2), ("consider_field_sigma_nT", 3.0))}
@@ -165,7 +167,7 @@ RAW_RESULTS = "raw_results.json"
 
 @dataclass(frozen=True)
 class PaperRow:
-    """One row of SPEC §6: what to run and what the paper reported.
+    """One row of docs/paper/README.md: what to run and what the paper reported.
 
     ``criterion``: ``"ukf"`` (≤ 1.5× avg, ≤ 2× max), ``"bias_noest"`` (≥ 3× the ``ref`` row's average),
     ``"ekf"`` (reported, not judged), ``"magsat"`` (acquisition ≤ 12 h, max 24–36 h ≤ 2× paper),
@@ -255,7 +257,7 @@ def _t5(ft: str, dt: str, label: str, avg: float, mx: float, rac: tuple[float, f
                     filter_type=ft, criterion="ukf" if ft == "ukf" else "ekf", paper_rac_max_km=rac)
 
 
-#: Every row of SPEC §6 except MAGSAT, in the paper's order.
+#: Every row of docs/paper/README.md except MAGSAT, in the paper's order.
 ROWS: tuple[PaperRow, ...] = (
     _t2(400, 0.71, 1.79), _t2(600, 0.45, 1.12), _t2(800, 0.48, 1.10), _t2(1000, 0.59, 1.82),
     _t2(1500, 0.70, 1.62),

@@ -1,7 +1,8 @@
 """The one estimation pipeline: CAN frames in → decoded samples → filter steps → records to sinks.
 
 ``hil estimate`` (a ``frames.log`` offline) and ``hil serve`` (a live bus) drive the *same*
-:class:`Pipeline` object (SPEC §9 rule 4), so offline and live estimates are identical for the same
+:class:`Pipeline` object (docs/design.md, layer rule 4), so offline and live estimates are identical for the
+same
 frames.  The data flow of one frame::
 
     on_frame(t_rx, id, data) ─▶ SampleAssembler (firmware_sim.codec: DLC, ID, CRC, counters,
@@ -11,7 +12,7 @@ frames.  The data flow of one frame::
     step(sample) ─▶ validation (STATUS flags, attitude needed?, filter epoch) ─▶ on_reject
          │        ─▶ t_s = TT seconds since the scenario epoch
          │        ─▶ filter.predict(t_s); filter.update(y, t_s, model=measurement.for_sample(q))
-         │        ─▶ acquisition mode bookkeeping (SPEC §2)
+         │        ─▶ acquisition mode bookkeeping (docs/guide/scenarios.md)
          ▼
     sinks.on_sample, on_residual, on_state   (+ on_health every N samples, at a mode change, at close)
 
@@ -34,7 +35,7 @@ Where each check lives (one place each)
   for jumps that persist (``step_detected``; armed only outside acquisition) — a residual with
   ``accepted = False``, counted in ``gate_rejects``, never an input reject.
 
-Acquisition mode (SPEC §2, scenario ``[filter] acquisition*``)
+Acquisition mode (docs/guide/scenarios.md, scenario ``[filter] acquisition*``)
 --------------------------------------------------------------
 While acquiring: κ = ``acquisition_kappa`` (UKF ``set_scaling``), and underweighting
 ``S = f·P_yy + R`` with f = ``acquisition_underweight`` (the core's ``underweight_p = f − 1``).
@@ -749,7 +750,8 @@ class Pipeline:
 
     def _maybe_switch_consider_on(self, t_s: float) -> None:
         """Give the consider parameters their a-priori covariance (σ_c² I, uncorrelated with the rest) once
-        acquisition is over and ``consider_field_start_h`` has elapsed (SPEC §2: after the first orbits
+        acquisition is over and ``consider_field_start_h`` has elapsed (docs/guide/scenarios.md: after the
+        first orbits
         converge).  Their mean is 0 and stays 0 (zero gain), so this only widens P."""
         from hil.estimation.ukf import FilterState
 
@@ -850,7 +852,8 @@ class Pipeline:
         """Continue from a :meth:`snapshot` (same scenario, same filter type); raises
         :class:`~hil.errors.DataError` for a snapshot of another format, scenario or filter.  A
         covariance that is not positive definite is repaired by the filter's ``set_state`` and
-        counted in ``repairs`` (``"set_state:<kind>"``, SPEC §8), so the next health record shows it."""
+        counted in ``repairs`` (``"set_state:<kind>"``, docs/guide/service.md), so the next health record
+        shows it."""
         from hil.estimation.ukf import FilterState
 
         if snap.get("format") != SNAPSHOT_FORMAT:

@@ -1,4 +1,5 @@
-"""``hil review RUN.mcap``: error statistics of a run, over a time window (default 20–48 h, SPEC §4, §6).
+"""``hil review RUN.mcap``: error statistics of a run, over a time window (default 20–48 h, the paper's
+window: docs/paper/README.md).
 
     hil review RUN.mcap [--json] [--window-h A B] [--plot F.png | --plot DIR]
 
@@ -52,7 +53,7 @@ __all__ = ["DEFAULT_WINDOW_H", "ErrorTrack", "error_track", "review_stats", "tim
            "plot_review",
            "register", "run"]
 
-#: SPEC §4: the default statistics window, h.
+#: The default statistics window, h (the paper's, docs/paper/README.md).
 DEFAULT_WINDOW_H = (20.0, 48.0)
 #: RSS below which the filter counts as acquired (``time_to_5km_h``), km.
 ACQUIRED_KM = 5.0

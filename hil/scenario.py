@@ -1,4 +1,4 @@
-"""The scenario file (TOML): the one contract every command reads (SPEC §3).
+"""The scenario file (TOML): the one contract every command reads (docs/guide/scenarios.md).
 
 A scenario says *what happens* (orbit, spacecraft, truth models, sensor) and *what the filter
 assumes* (dynamics case, field model, tuning).  ``firmware_sim`` reads the first half to make the
@@ -382,8 +382,16 @@ class OrbitSpec:
 class SpacecraftSpec:
     """``[spacecraft]`` (truth side): drag and SRP properties.
 
-    ``cd`` 2.0 (0, 10]; ``area_to_mass_m2_kg`` 0.02 [0, 10]; ``cr`` 1.0 [0, 3] — the paper's HPOP
-    values.  The true B* = cd · area_to_mass_m2_kg (``bstar_m2_kg``; 0.04 m²/kg for the defaults).
+    The defaults are the paper's HPOP values.  The true B* = cd · area_to_mass_m2_kg
+    (``bstar_m2_kg``; 0.04 m²/kg for the defaults).
+
+    ========================== =========== =======================================================
+    key                        default     allowed / meaning
+    ========================== =========== =======================================================
+    ``cd``                     2.0         drag coefficient C_D, (0, 10]
+    ``area_to_mass_m2_kg``     0.02        area-to-mass ratio A/m, m²/kg, [0, 10]
+    ``cr``                     1.0         SRP reflectivity coefficient C_R, [0, 3]
+    ========================== =========== =======================================================
     """
 
     _TABLE: ClassVar[str] = "spacecraft"
@@ -406,7 +414,7 @@ class SpacecraftSpec:
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class TruthSpec:
-    """``[truth]`` (read by ``firmware_sim`` only): the models that make the truth (SPEC §2).
+    """``[truth]`` (read by ``firmware_sim`` only): the models that make the truth (docs/design.md).
 
     ========================== =========== =======================================================
     key                        default     allowed / meaning
@@ -509,7 +517,7 @@ class SensorSpec:
 class FilterSpec:
     """``[filter]`` (read by ``hil``): the estimator's model and tuning.
 
-    SPEC §3 keys (defaults = the paper's tuning, Tables 1–2):
+    The paper's keys (docs/guide/scenarios.md; the paper's values are the ``tuning = "paper"`` preset):
 
     ================================ ============== ==============================================
     key                              default        allowed / meaning
@@ -518,35 +526,57 @@ class FilterSpec:
     ``dynamics``                     "E"            A | B | C | D | E (paper Table 1)
     ``field_model``                  "IGRF9"        ``FIELD_MODELS``; IGRF9 paper regime, IGRF8 realistic
     ``estimate_bias``                "none"         none | x | xyz (body-frame bias states)
+    ``tuning``                       "derived"      the preset that fills every tuning key left
+                                                    unset: derived (from the models and the orbit,
+                                                    hil.estimation.tuning) | paper (the paper's
+                                                    literal values)
     ``initial_position_error_km``    [300]*3        initial estimate − truth, J2000, km, |·| ≤ 1e5
     ``initial_velocity_error_m_s``   [0]*3          initial estimate − truth, J2000, m/s, |·| ≤ 1e5
-    ``sigma_position_km``            30.0           P0 1σ per axis, km, (0, 1e5]
-    ``sigma_velocity_m_s``           30.0           P0 1σ per axis, m/s, (0, 1e5]
-    ``sigma_bstar``                  0.001          P0 1σ of B*, m²/kg, (0, 10]
-    ``bstar0``                       0.04           initial B*, m²/kg, inside ``bstar_bounds``
-    ``process_noise_acc_m_s2``       1e-5           σ_w1–3, m/s², [0, 1]
+    ``sigma_position_km``            derived        P0 1σ per axis, km, (0, 1e5]; derived: |δr|
+                                                    (≥ 1 km); paper: 30
+    ``sigma_velocity_m_s``           derived        P0 1σ per axis, m/s, (0, 1e5]; derived:
+                                                    max(|δv|, n|δr|, 1 m/s); paper: 30
+    ``sigma_bstar``                  derived        P0 1σ of B*, m²/kg, (0, 10]; derived: 0.3·B*₀;
+                                                    paper: 0.001
+    ``bstar0``                       derived        initial B*, m²/kg, inside ``bstar_bounds``;
+                                                    derived: cd·A/m of ``[spacecraft]``; paper: 0.04
+    ``process_noise_acc_m_s2``       derived        σ_w1–3, m/s², [0, 1] (isotropic; setting it
+                                                    selects the isotropic form); paper: 1e-5
     ``process_noise_bstar``          1e-5           σ_w4, m²/(kg·s) as in the paper, [0, 1]
     ``process_noise_bias_nT``        0.1            bias random walk 1σ, nT, [0, 1e4]
     ``measurement_noise_nT``         20.0           σ_η, nT, (0, 1e5]
     ``alpha``                        1.0            (0, 10]
     ``beta``                         2.0            [0, 10]
-    ``kappa``                        "3-L"          a number or "3-L"; L + κ > 0
+    ``kappa``                        derived        a number or "3-L"; L + κ > 0; derived: 0
+                                                    (positive weights); paper: "3-L"
     ================================ ============== ==============================================
 
     Extra keys (this project):
 
     ================================ ============== ==============================================
     ``sigma_bias_nT``                50.0           P0 1σ of each bias state, nT, (0, 1e5]
-    ``process_noise_acc_rsw_m_s2``   unset          [σ_R, σ_S, σ_W] m/s², each [0, 1]: the acceleration
+    ``process_noise_acc_rsw_m_s2``   derived        [σ_R, σ_S, σ_W] m/s², each [0, 1]: the acceleration
                                                     noise per axis of the RSW frame (radial,
                                                     along-track, cross-track) of the mean state at
                                                     the start of each prediction; when set it
-                                                    replaces the isotropic ``process_noise_acc_m_s2``
-    ``gate_nis``                     25.0           reject when NIS = νᵀS⁻¹ν exceeds this, (0, inf];
+                                                    replaces the isotropic ``process_noise_acc_m_s2``;
+                                                    derived from the gravity the filter's truncation
+                                                    drops (docs/robust-defaults.md)
+    ``gate_nis``                     derived        reject when NIS = νᵀS⁻¹ν exceeds this, (0, inf];
                                                     inf = no gate.  25 = a 5σ scalar innovation
                                                     (false-reject p ≈ 5.7e-7; 1.6e-5 for 3-D vector)
     ``gate_warmup_updates``          10             first N updates are never gated, [0, 1e9]
-    ``acquisition``                  false          start in acquisition mode (large initial error)
+    ``acquisition``                  derived        start in acquisition mode (large initial error);
+                                                    derived: true; paper: false
+    ``acquisition_method``           derived        batch (batch least squares handed over to the
+                                                    UKF, hil.estimation.batch) | ukf (the UKF's own
+                                                    acquisition mode)
+    ``acquisition_arc_h``            derived        the batch arc, h (derived: two revolutions)
+    ``acquisition_chi2_max``         2.0            the χ²/dof the batch fit must reach
+    ``lock_monitor``                 derived        windowed NIS lock monitor (hil.estimation.lock):
+                                                    declares loss and re-acquires
+    ``lock_window_h``                derived        its window, h (derived: one revolution)
+    ``lock_nis_max``                 2.0            loss when the window's mean NIS/dof exceeds this
     ``acquisition_kappa``            0.0            κ while acquiring (0: positive weights); L+κ > 0
     ``acquisition_underweight``      1.0            factor f ≥ 1 on the sigma-point part of the
                                                     innovation covariance, S = f·P_yy + R; 1 = off
@@ -842,6 +872,16 @@ class Scenario:
 
     Required: ``name``, ``epoch``, ``duration_h``, ``sample_interval_s``, ``[orbit]``; the other
     tables default to their dataclass defaults.
+
+    ========================== =========== =======================================================
+    key                        default     allowed / meaning
+    ========================== =========== =======================================================
+    ``name``                   required    1–64 characters ``[A-Za-z0-9_.-]`` (the zenoh
+                                           ``<spacecraft>`` segment)
+    ``epoch``                  required    UTC, ``YYYY-MM-DDTHH:MM:SS[.ffffff]Z``
+    ``duration_h``             required    arc length, h, (0, 1440]
+    ``sample_interval_s``      required    sample cadence, s, (0, 86400]
+    ========================== =========== =======================================================
     """
 
     _TABLE: ClassVar[str] = ""

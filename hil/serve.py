@@ -16,7 +16,8 @@ Data flow (one process, one asyncio event loop; a thread only for a bus without 
 
 Because ``hil estimate`` and ``hil serve`` drive the *same* :class:`~hil.pipeline.Pipeline` with the
 same :func:`~hil.estimation.setup.build_filter`, the same frames give bit-identical estimates offline
-and live (SPEC §9 rule 4; tests/test_serve_e2e.py checks it).  The filter runs on the samples' time
+and live (docs/design.md, layer rule 4; tests/test_serve_e2e.py checks it).  The filter runs on the samples'
+time
 tags, never on the receive clock.
 
 Start-up order, so that "ready" means ready: scenario → filter → **warm-up** (a throw-away filter of
@@ -55,12 +56,12 @@ a last snapshot → :meth:`Pipeline.close` (an open sample becomes ``incomplete_
 exit 0.  ``--idle-exit S`` also stops once S seconds passed without a frame after the first one
 (for tests and ``hil demo``).  A failing bus is exit 1, after the files were finished.
 
-Bad input (SPEC §8) is the pipeline's and the codec's business: counted (``/health`` rejects),
+Bad input (docs/guide/service.md) is the pipeline's and the codec's business: counted (``/health`` rejects),
 recorded with its reason (``/mag/reject``), never a crash, never a silent filter update.  The zenoh
 sink never raises and publishes with congestion control DROP, so a zenoh peer that appears,
 disappears or stalls never stops estimating or recording; MCAP is the record of truth.
 
-Crash safety and resume (SPEC §8)
+Crash safety and resume (docs/guide/service.md)
 ---------------------------------
 The MCAP is flushed only at *checkpoints*, and every checkpoint first writes the pipeline's
 :meth:`~hil.pipeline.Pipeline.snapshot` as a message on ``/estimate/snapshot`` (schema

@@ -1,7 +1,8 @@
 """Linux virtual CAN (vcan) interfaces: create, remove, inspect, and pick the default CAN bus.
 
-The service talks to the magnetometer front end over SocketCAN when the kernel has it (SPEC §4: "the
-default picks socketcan when vcan0 is up") and over python-can's ``udp_multicast`` otherwise.  This
+The service talks to the magnetometer front end over SocketCAN when the kernel has it
+(docs/guide/socketcan.md: the
+default picks socketcan when vcan0 is up) and over python-can's ``udp_multicast`` otherwise.  This
 module is the small, dependency-free adapter between that choice and the operating system:
 
 * :func:`vcan_status` / :func:`vcan_is_up` read ``/sys/class/net/<name>/{type,flags,operstate}``;
@@ -63,7 +64,7 @@ ARPHRD_CAN = 280
 IFF_UP = 0x1
 #: Capability number of ``CAP_NET_ADMIN`` (``include/uapi/linux/capability.h``).
 CAP_NET_ADMIN = 12
-#: Default interface name (SPEC §4).
+#: Default interface name (docs/guide/socketcan.md).
 DEFAULT_VCAN = "vcan0"
 
 SYS_CLASS_NET = Path("/sys/class/net")
@@ -143,7 +144,7 @@ def af_can_available() -> bool:
 
 
 def default_can_interface() -> tuple[str, str]:
-    """The python-can ``(interface, channel)`` to use by default (SPEC §4).
+    """The python-can ``(interface, channel)`` to use by default (docs/guide/socketcan.md).
 
     ``("socketcan", "vcan0")`` when vcan0 is up and ``AF_CAN`` sockets work; otherwise
     ``("udp_multicast", UdpMulticastBus.DEFAULT_GROUP_IPv6)``, python-can's default IPv6 group, which

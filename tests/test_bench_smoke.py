@@ -1,8 +1,10 @@
-"""``hil bench --quick --json`` runs and reports every SPEC §7 figure (a smoke test: no timing asserted).
+"""``hil bench --quick --json`` runs and reports every docs/reference/benchmarks.md figure (a smoke test: no
+timing asserted).
 
 It checks that the command runs end to end on the shipped recording (filters, FilterPy, ``hil
 estimate``, ``hil serve`` over udp_multicast and zenoh), that the JSON object has every key of
-SPEC §7 and the machine description, and that each figure is a positive number — except a service
+docs/reference/benchmarks.md and the machine description, and that each figure is a positive number — except
+a service
 figure may be absent (None) when ``hil serve`` could not run here, with the reason in ``notes``.
 Two physical checks ride along: FilterPy's UKF and ours are the same algorithm (module docstring of
 :mod:`hil.bench`), so their estimates agree to far below the filter's own σ (≈ km here → < 1 m);

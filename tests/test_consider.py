@@ -1,4 +1,5 @@
-"""Consider parameters on the field model (SPEC §2): the unit-coefficient basis, the Schmidt update of the
+"""Consider parameters on the field model (docs/guide/scenarios.md): the unit-coefficient basis, the Schmidt
+update of the
 UKF and EKF on a linear problem, the scalar field model with corrections, and the pipeline's switch-on.
 
 A Schmidt ("consider") Kalman filter carries parameters c in the state with their covariance, but gives them

@@ -6,7 +6,7 @@
   checks, ``sh -c`` scripts included) must parse with the real CLI parsers
   (``hil.cli.build_parser()``, ``firmware_sim.cli.build_parser()``): the subcommand must exist and
   every flag must be accepted.  A failure names the service, the command and argparse's complaint.
-* The structure SPEC §4/§5 and the docker notes require: a NET_ADMIN vcan sidecar whose network
+* The structure docs/guide/socketcan.md describes: a NET_ADMIN vcan sidecar whose network
   namespace the estimator and the front end share, a zenoh router on a pinned version matching the
   Python client, explicit endpoints that agree between router and client, an output volume holding
   the MCAP and RRD paths.

@@ -203,7 +203,8 @@ def test_resume_with_the_real_filter(recording: Path, tmp_path: Path) -> None:
     """run(A+B) vs run(A) → snapshot file → restore → run(B) with build_filter's UKF.
 
     Bit-identical: the models' EnvironmentCache evaluates every entry at its own µs key, so the
-    geometry never depends on the history of requests (SPEC §8: resume to the same final estimate).
+    geometry never depends on the history of requests (docs/guide/service.md: resume to the same final
+    estimate).
     """
     from hil.estimation.setup import build_filter
     from hil.pipeline import load_snapshot, save_snapshot

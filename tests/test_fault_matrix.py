@@ -1,4 +1,5 @@
-"""The fault matrix of SPEC §8, end to end through ``hil estimate`` (the Pipeline with its MCAP sink).
+"""The fault matrix of docs/guide/service.md, end to end through ``hil estimate`` (the Pipeline with its MCAP
+sink).
 
 Each row of §8 that concerns the input stream and the filter, injected into the first 160 real
 samples of the shipped recording (``firmware_sim.faults.FaultInjector`` at explicit indices, and

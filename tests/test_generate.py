@@ -80,7 +80,7 @@ def test_layout_manifest_and_hashes(rec: Path, tmp_path: Path) -> None:
     assert tm["gravity"] == "EGM96 70x70" and "NRLMSIS" in tm["atmosphere"] and "DE421" in tm["ephemeris"]
     assert "IERS" in tm["eop"] and "shadow" in tm["srp"]
     fg = man["field_generation"]
-    assert "IGRF14" in fg["main"] and len(fg["extra_terms"]) == 3  # crustal, external, jumps (SPEC §2)
+    assert "IGRF14" in fg["main"] and len(fg["extra_terms"]) == 3  # crustal, external, jumps (docs/design.md)
     assert "faults" not in man
 
 

@@ -268,7 +268,7 @@ def test_per_point_kernel_matches_array_api() -> None:
 
 
 # --------------------------------------------------------------------------------------------------
-# Physical sanity and the SPEC's model-error figures
+# Physical sanity and the model-error figures of docs/design.md
 # --------------------------------------------------------------------------------------------------
 def _surface_sphere(r_m: float, step_deg: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     lat = np.radians(np.arange(-90.0, 90.0 + step_deg / 2, step_deg))
@@ -299,7 +299,7 @@ def test_sanity_values_2000() -> None:
 
 
 def test_spec_model_error_figures_600km() -> None:
-    """SPEC §2: at 600 km over 2000-01-01…03, |B| of IGRF8 vs IGRF10 differs by ≈ 11 nT RMS, 44 nT
+    """docs/design.md: at 600 km over 2000-01-01…03, |B| of IGRF8 vs IGRF10 differs by ≈ 11 nT RMS, 44 nT
     max; IGRF9 vs IGRF10 by ≈ 0.01 nT (both hold DGRF2000; only the SV to 2005 differs slightly).
     Area-weighted RMS on a 2° grid: the grid changes the RMS by < 1 % and may miss the maximum by a
     little, hence the brackets."""

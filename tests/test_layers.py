@@ -1,4 +1,4 @@
-"""The layer rules of SPEC §9, checked by walking every module's imports (Orekit's ArchUnit habit).
+"""The layer rules of docs/design.md, checked by walking every module's imports (Orekit's ArchUnit habit).
 
 (1) hil.physics, hil.geomag and hil.estimation import nothing from hil.io, the CLI or firmware_sim;
 (2) nothing in hil imports firmware_sim's truth models (only its codec and scenario reader);

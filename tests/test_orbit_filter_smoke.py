@@ -1,6 +1,6 @@
 """A short, honest end-to-end smoke run of the orbit UKF and EKF built by ``build_filter``.
 
-Truth (made here from hil.physics with *other* models than the filter's, SPEC §2 in miniature):
+Truth (made here from hil.physics with *other* models than the filter's, docs/design.md in miniature):
 EGM96 20×20 gravity + analytic Sun/Moon, no drag, IERS EOP (the filter: JGM3 4×4 + Harris–Priester
 drag with estimated B*, no third bodies, the paper's constant EOP); field IGRF10 (the filter: IGRF9),
 20 nT white noise on |B|, 600 km, i = 98.3°, 30 s samples, 6 h; initial error 30 km per axis

@@ -1,4 +1,5 @@
-"""Reliability of the inputs (SPEC §8): property tests of the CAN sample decoder and the scenario reader.
+"""Reliability of the inputs (docs/guide/can.md, docs/guide/scenarios.md): property tests of the CAN sample
+decoder and the scenario reader.
 
 The decoder (:class:`firmware_sim.codec.SampleAssembler`) must never raise, whatever bytes, IDs,
 DLCs and times arrive, and must account for every frame.  The invariant it guarantees (read from its
@@ -19,7 +20,7 @@ rules): each frame pushed ends in exactly one of
 
 The scenario reader: beyond tests/test_scenario.py's fuzzing (anything parses or raises
 ConfigError), an unknown key or a value of the wrong type at a *known* key must raise a
-ConfigError whose ``key`` is that dotted key (SPEC §8: "a clear error naming the key").
+ConfigError whose ``key`` is that dotted key (docs/guide/scenarios.md: a clear error naming the key).
 """
 
 from __future__ import annotations

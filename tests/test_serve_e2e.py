@@ -3,7 +3,7 @@
 front end (``firmware-sim play`` subprocess) ──udp_multicast, private group and port──▶ service
 (``hil serve`` subprocess) ──zenoh, loopback peer on a free port──▶ subscriber (a third process,
 :data:`SUBSCRIBER`), and the service's MCAP and .rrd read back afterwards.  The estimates must equal
-``hil estimate`` on the same recording exactly (SPEC §9 rule 4: one pipeline, live and offline).
+``hil estimate`` on the same recording exactly (docs/design.md, layer rule 4: one pipeline, live and offline).
 
 The helpers here (:class:`Procs`, :func:`make_recording`, :func:`start_serve`, ...) are shared with
 tests/test_serve_faults.py and tests/test_serve_resume.py.

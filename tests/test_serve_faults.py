@@ -1,4 +1,4 @@
-"""``hil serve`` under every kind of bad input of SPEC §8, live over a cross-process bus.
+"""``hil serve`` under every kind of bad input of docs/guide/service.md, live over a cross-process bus.
 
 The front end injects the faults itself (``firmware-sim play --faults``, :mod:`firmware_sim.faults`:
 drop, dup, reorder, crc, dlc, unknown id, nan, saturated, freeze, jump) at explicit, well separated

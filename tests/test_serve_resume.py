@@ -1,4 +1,5 @@
-"""``hil serve`` stopped and killed mid-run, resumed, and with zenoh peers coming and going (SPEC §8).
+"""``hil serve`` stopped and killed mid-run, resumed, and with zenoh peers coming and going
+(docs/guide/service.md).
 
 * SIGTERM mid-run: a finished MCAP (summary present, ``make_reader`` works) and a readable ``.rrd``.
 * SIGKILL mid-run: the MCAP is readable up to its last flushed chunk, which ends with a snapshot taken

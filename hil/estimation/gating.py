@@ -8,7 +8,7 @@ normalised innovation squared is
 which for a consistent filter is χ²-distributed with m degrees of freedom. A sample whose NIS
 exceeds the threshold — the χ²_m quantile for a probability p (default 0.9999, i.e. one good sample
 in 10 000 rejected), or a fixed value — is rejected: the filter does **not** update (the prediction
-stands) and the decision is recorded with its reason (SPEC §8; Orekit ``DynamicOutlierFilter``
+stands) and the decision is recorded with its reason (docs/guide/service.md; Orekit ``DynamicOutlierFilter``
 habit). During a warm-up of the first K updates nothing is gated, because the initial covariance
 is not yet a statement the gate can trust.
 

@@ -1,6 +1,7 @@
 """Build the orbit filter of a scenario: time context, models, initial state, UKF or EKF.
 
-:func:`build_filter` reads only what the filter may know (SPEC §2–§3): the epoch, ``[orbit]`` (the
+:func:`build_filter` reads only what the filter may know (docs/design.md, docs/guide/scenarios.md): the
+epoch, ``[orbit]`` (the
 *nominal* elements), ``[spacecraft]`` (C_D, A/m, C_R: the nominal spacecraft properties the filter's
 force model uses) and ``[filter]``.  It never reads ``[truth]`` or ``[sensor]``.
 
@@ -36,7 +37,7 @@ Choices made here (each documented where it is made):
   ``consider_field_start_h`` and the end of acquisition), constant, and never updated
   (``filter.consider``: a Schmidt filter);
   the measurement models add their field (:mod:`hil.estimation.field_measurement`).  They widen the
-  covariance by what a field-model error of that size can do to the orbit (SPEC §2).
+  covariance by what a field-model error of that size can do to the orbit (docs/guide/scenarios.md).
 * **State constraint** — the posterior mean's B* is clipped to ``bstar_bounds`` (the force already
   clips B* per sigma point, :mod:`hil.estimation.orbit_process`).
 

@@ -251,7 +251,8 @@ def matrix_sqrt_psd(Q: FloatArray) -> FloatArray:
 
 @dataclass(frozen=True, slots=True)
 class RepairRecord:
-    """What a covariance repair did (SPEC §8: loss of positive definiteness is repaired and flagged).
+    """What a covariance repair did (docs/guide/service.md: loss of positive definiteness is repaired and
+    flagged).
 
     ``stage``: where (``"predict"``, ``"update"``, ``"set_state"``, …); ``kind``:
     ``"eigenvalue"`` (correlation-space eigenvalue repair), ``"eigenvalue+nonpositive_variance"``,

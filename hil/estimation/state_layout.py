@@ -13,7 +13,7 @@ State (paper eqs. 1–3, Table 1; bias states of §III.C)::
 The consider parameters (``filter.consider_field_degree``) are constant (no process noise) and carried
 only so that their covariance with the orbit is tracked: the filter's gain for them is zero (a Schmidt
 "consider" filter), so they make the covariance honest about the field-model error without trying to
-estimate it (estimating them from a scalar field is what the SPEC §2 prototype saw diverge).
+estimate it (estimating them from a scalar field is what an earlier prototype saw diverge).
 
 Process noise (the augmented part of the UKF's sigma points, the ``w`` of the EKF's Γ)::
 

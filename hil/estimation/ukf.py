@@ -40,7 +40,8 @@ in update — the correlation-space eigenvalue repair
 (:func:`hil.estimation.sigma_points.repair_covariance`). Each
 :class:`~hil.estimation.sigma_points.RepairRecord` goes into the step's result (``repairs``).
 Note that positive definiteness is not consistency: a negative centre weight can make P̄ too *small*
-(the covariance collapse the SPEC describes for acquisition); that is what ``set_scaling(kappa=0)``
+(the covariance collapse docs/guide/scenarios.md describes for acquisition); that is what
+``set_scaling(kappa=0)``
 and underweighting are for.
 
 Acquisition knobs (the rule for when to use them is orbit-specific and belongs to the caller):
@@ -233,7 +234,7 @@ class FilterHistory:
 
 @dataclass(frozen=True, slots=True)
 class UpdateResult:
-    """Record of one measurement update (for ``/estimate/residual``; SPEC §5, §8).
+    """Record of one measurement update (for ``/estimate/residual``; docs/guide/service.md).
 
     ``accepted``/``reason``/``nis``/``threshold``/``dof``: the gate's decision
     (:mod:`hil.estimation.gating`); ``innovation`` ν = y − ŷ ``(m,)``; ``y_pred`` ŷ ``(m,)``;

@@ -132,7 +132,7 @@ class RxFrame(NamedTuple):
 def default_channel(interface: str) -> str | None:
     """Default channel per interface: ``vcan0`` (socketcan, virtual); python-can's IPv6 group (udp_multicast).
 
-    The same rule as ``firmware_sim.player.default_channel`` (which ``hil`` may not import, SPEC §9).
+    The same rule as ``firmware_sim.player.default_channel`` (which ``hil`` may not import, docs/design.md).
     """
     if interface == "udp_multicast":
         import can.interfaces.udp_multicast as udp

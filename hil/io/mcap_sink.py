@@ -1,4 +1,5 @@
-"""MCAP recording of a run (SPEC §5): JSON messages with jsonschema schemas, zstd chunks, crash-safe.
+"""MCAP recording of a run (docs/guide/service.md): JSON messages with jsonschema schemas, zstd chunks,
+crash-safe.
 
 :class:`McapSink` writes every topic of :mod:`hil.io.schemas`; the log time (and publish time) of a
 message is its mission time in ns, so a replay in Foxglove runs on the spacecraft's clock and two

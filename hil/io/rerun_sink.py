@@ -1,4 +1,5 @@
-"""Rerun recording of a run (SPEC §5): error tracks, residuals, B*, biases, both orbits in 3D, ground track.
+"""Rerun recording of a run (docs/guide/service.md): error tracks, residuals, B*, biases, both orbits in 3D,
+ground track.
 
 Everything is on one timeline, ``mission_time`` (the sample time tags, POSIX UTC), in a
 :class:`rerun.RecordingStream` of its own (not the global one, so several coexist).  Entities::

@@ -1,4 +1,4 @@
-"""JSON schemas of every recorded topic (SPEC §5) and the builders of their messages.
+"""JSON schemas of every recorded topic (docs/guide/service.md) and the builders of their messages.
 
 MCAP channels use the ``json`` message encoding with ``jsonschema`` schemas (JSON Schema draft
 2020-12), which Foxglove decodes; its Plot panel plots any numeric field, so the quantities worth
@@ -18,7 +18,8 @@ Conventions
 
 Topics (:data:`TOPICS`): ``/can/frames``, ``/mag/sample``, ``/mag/reject``, ``/estimate/state``,
 ``/estimate/residual``, ``/truth/state``, ``/estimate/error``, ``/health``.  ``/mag/reject`` is this
-project's addition to SPEC §5's list: every frame or sample not used, with the reason (SPEC §8).
+project's addition to the topic list of docs/guide/service.md: every frame or sample not used, with the
+reason (docs/guide/service.md).
 """
 
 from __future__ import annotations

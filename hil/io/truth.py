@@ -1,8 +1,8 @@
 """The truth as a *file* (``truth.csv``) and the output-side comparison estimate − truth.
 
-The filter never sees the truth (SPEC §9 rule 2): :class:`TruthSink` listens to the pipeline's
+The filter never sees the truth (docs/design.md, layer rule 2): :class:`TruthSink` listens to the pipeline's
 state records and emits ``/truth/state`` and ``/estimate/error`` records to the sinks it wraps.
-Nothing here imports ``firmware_sim``; ``truth.csv`` is read as the file SPEC §4 defines::
+Nothing here imports ``firmware_sim``; ``truth.csv`` is read as the file docs/guide/can.md defines::
 
     time_utc,x_m,y_m,z_m,vx_m_s,vy_m_s,vz_m_s
     2000-01-01T12:00:00.000Z,6978137.0000,0.0000,0.0000,0.0000000,1085.1634000,7477.6770000

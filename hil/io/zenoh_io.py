@@ -35,8 +35,8 @@ subscriber sees every record in the order the pipeline emitted it (tests/test_ze
 **Why DROP everywhere.** A zenoh publisher with congestion control BLOCK waits when a peer's
 transmission queue is full, i.e. a slow or stalled subscriber would stall ``on_state`` and with it
 the estimator.  A bench user needs the opposite: the filter keeps estimating and recording (the
-MCAP is the record of truth, SPEC §8: "Zenoh peer gone: the service keeps estimating and
-recording"), and a slow watcher may lose samples, which it sees as ``seq`` gaps and can recover
+MCAP is the record of truth, docs/guide/service.md: a zenoh peer gone, the service keeps estimating and
+recording), and a slow watcher may lose samples, which it sees as ``seq`` gaps and can recover
 with a query on ``.../latest``.  The links are reliable (TCP), so on a healthy loopback link
 nothing is lost.  Batching stays on (``express=False``): zenoh flushes a batch as soon as its
 transmit task runs, so the latency is the same as with ``express=True`` (measured: median about
@@ -52,7 +52,7 @@ logged once per kind.
 **Configuration** (:func:`zenoh_config`), resolved in this order: explicit ``listen``/``connect``
 endpoints (flags) → the zenoh config file (JSON5 or YAML: endpoints, TLS under
 ``transport/link/tls``, ``access_control``, ``transport/auth/usrpwd``...) → the embedded default
-peer mode, multicast scouting off, listening on ``tcp/127.0.0.1:7447`` (SPEC §5).  A default is
+peer mode, multicast scouting off, listening on ``tcp/127.0.0.1:7447`` (docs/guide/zenoh.md).  A default is
 applied only where the file leaves the key unset, and a file that asks for TLS never gets the
 plain-TCP listen default (docs/zenoh-security.md: TLS, mutual TLS, access control).
 
@@ -98,7 +98,7 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-#: The service's embedded listen endpoint (SPEC §5) and what watchers connect to by default.
+#: The service's embedded listen endpoint (docs/guide/zenoh.md) and what watchers connect to by default.
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 DEFAULT_LISTEN: tuple[str, ...] = (DEFAULT_ENDPOINT,)
 #: Watchers (``hil watch``) listen nowhere and connect to the service's default endpoint.

@@ -1,6 +1,6 @@
 """Sun and Moon ephemerides and the third-body acceleration.
 
-Two ephemerides, one per side of the honest simulation (SPEC §2):
+Two ephemerides, one per side of the honest simulation (docs/design.md):
 
 * **Filter side** — the analytical low-precision series of Montenbruck & Gill, *Satellite Orbits*
   (2000), §3.3.2, eqs. (3.43)–(3.49): the Sun from its mean anomaly (Keplerian ellipse with the

@@ -20,7 +20,7 @@ D     r, v, B*     2×0 + drag
 E     r, v, B*     4×4 + drag   (the default)
 ====  ===========  =========================================================
 
-Truth (SPEC §2): EGM96 70×70, NRLMSIS with observed F10.7/Ap, DE421 Sun/Moon, SRP with a conical
+Truth (docs/design.md): EGM96 70×70, NRLMSIS with observed F10.7/Ap, DE421 Sun/Moon, SRP with a conical
 Earth shadow.  The truth and the filter share these *functions* but never a model: the coefficient
 files, degrees, atmosphere and ephemeris differ.
 """
@@ -138,7 +138,7 @@ def paper_case(case: str, *, cd: float = 2.0, area_to_mass_m2_kg: float = 0.02, 
 def truth_force_model(*, cd: float, area_to_mass_m2_kg: float, cr: float, gravity: str = "EGM96",
                       degree: int = 70, atmosphere: str = "nrlmsis", third_body: str = "de421",
                       srp: str = "conical") -> ForceModel:
-    """The truth's force model (SPEC §2): EGM96 70×70, NRLMSIS, DE421, SRP with conical shadow."""
+    """The truth's force model (docs/design.md): EGM96 70×70, NRLMSIS, DE421, SRP with conical shadow."""
     drag: DragKind = "nrlmsis" if atmosphere.lower() == "nrlmsis" else "none"
     tb: ThirdBodyKind = "de421" if third_body.lower() == "de421" else "none"
     sr: SrpKind = {"shadow": "conical", "conical": "conical", "cylindrical": "cylindrical"}.get(

@@ -1,6 +1,6 @@
 """Truth-side thermosphere: NRLMSIS 2.x through :mod:`pymsis`, driven by the vendored space weather.
 
-The filter never sees this model (SPEC §2: truth NRLMSIS, filter Harris–Priester).
+The filter never sees this model (docs/design.md: truth NRLMSIS, filter Harris–Priester).
 
 **Space weather.** ``hil/data/atmosphere/SW-All_1957-2016_from_GMAT.csv`` (CelesTrak SW-All layout,
 observed 1957-10-01 … 2016-09-20) is parsed here by :meth:`SpaceWeather.load` and the indices are
