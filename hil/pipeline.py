@@ -36,7 +36,7 @@ Where each check lives (one place each)
   ``accepted = False``, counted in ``gate_rejects``, never an input reject.
 
 Acquisition mode (docs/guide/scenarios.md, scenario ``[filter] acquisition*``)
---------------------------------------------------------------
+------------------------------------------------------------------------------
 While acquiring: κ = ``acquisition_kappa`` (UKF ``set_scaling``), and underweighting
 ``S = f·P_yy + R`` with f = ``acquisition_underweight`` (the core's ``underweight_p = f − 1``).
 Exit rule, checked after every update that reached the filter: the RSS position 1σ

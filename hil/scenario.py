@@ -532,10 +532,10 @@ class FilterSpec:
                                                     literal values)
     ``initial_position_error_km``    [300]*3        initial estimate − truth, J2000, km, |·| ≤ 1e5
     ``initial_velocity_error_m_s``   [0]*3          initial estimate − truth, J2000, m/s, |·| ≤ 1e5
-    ``sigma_position_km``            derived        P0 1σ per axis, km, (0, 1e5]; derived: |δr|
+    ``sigma_position_km``            derived        P0 1σ per axis, km, (0, 1e5]; derived: ‖δr‖
                                                     (≥ 1 km); paper: 30
     ``sigma_velocity_m_s``           derived        P0 1σ per axis, m/s, (0, 1e5]; derived:
-                                                    max(|δv|, n|δr|, 1 m/s); paper: 30
+                                                    max(‖δv‖, n‖δr‖, 1 m/s); paper: 30
     ``sigma_bstar``                  derived        P0 1σ of B*, m²/kg, (0, 10]; derived: 0.3·B*₀;
                                                     paper: 0.001
     ``bstar0``                       derived        initial B*, m²/kg, inside ``bstar_bounds``;

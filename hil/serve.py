@@ -62,7 +62,7 @@ sink never raises and publishes with congestion control DROP, so a zenoh peer th
 disappears or stalls never stops estimating or recording; MCAP is the record of truth.
 
 Crash safety and resume (docs/guide/service.md)
----------------------------------
+-----------------------------------------------
 The MCAP is flushed only at *checkpoints*, and every checkpoint first writes the pipeline's
 :meth:`~hil.pipeline.Pipeline.snapshot` as a message on ``/estimate/snapshot`` (schema
 :data:`SNAPSHOT_SCHEMA`) and then closes the chunk.  A checkpoint is taken right after a sample's
