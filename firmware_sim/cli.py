@@ -91,9 +91,9 @@ def _play(args: argparse.Namespace) -> int:
     kw = dict(interface=interface, channel=args.channel, speed=args.speed, start_offset_s=args.start_offset,
               decimate=args.decimate, quiet=args.quiet)
     if args.faults:
-        from firmware_sim.candump import read_log, write_log
         from firmware_sim.faults import FaultSpec
         from firmware_sim.generate import frames_with_faults
+        from hil.can.candump import read_log, write_log
 
         spec = FaultSpec.parse(args.faults)
         frames, ledger = frames_with_faults(list(read_log(args.log)), spec)

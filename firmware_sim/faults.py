@@ -9,7 +9,7 @@ Two levels:
   (a foreign frame inserted).
 
 Every injection is written to :attr:`FaultInjector.ledger` so a test can compare with the
-decoder's :attr:`~firmware_sim.codec.SampleAssembler.counts`.
+decoder's :attr:`~hil.can.codec.SampleAssembler.counts`.
 
 Spec string (``FaultSpec.parse``), comma-separated ``key=value`` items, e.g.
 ``"drop=0.01,dup=0.005,reorder=0.005,crc=0.002,dlc=0.001,bias_step=3600:x:50,jump=7200:200,freeze=100:5"``:
@@ -57,7 +57,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from firmware_sim.codec import (
+from hil.can.codec import (
     FRAME_IDS,
     FRAME_SPACING_S,
     FRAMES_PER_SAMPLE,
@@ -261,7 +261,7 @@ class FaultInjector:
     Sample indices are positions in the sample sequence given to :meth:`apply_samples`; frame
     indices are positions in the (clean) frame sequence given to :meth:`apply_frames`, and a
     frame fault's ``sample_index`` is ``frame_index // 5`` (valid for the regular stream of
-    :func:`~firmware_sim.codec.encode_stream`).
+    :func:`~hil.can.codec.encode_stream`).
     """
 
     def __init__(self, spec: FaultSpec | str | None) -> None:
@@ -398,5 +398,5 @@ class FaultInjector:
 
     def inject(self, samples: Sequence[MagSample],
                frame_spacing_s: float = FRAME_SPACING_S) -> list[TimedFrame]:
-        """Sample faults, encode (:func:`~firmware_sim.codec.encode_stream`), frame faults."""
+        """Sample faults, encode (:func:`~hil.can.codec.encode_stream`), frame faults."""
         return self.apply_frames(encode_stream(self.apply_samples(samples), frame_spacing_s))

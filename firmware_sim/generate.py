@@ -2,8 +2,8 @@
 
 A recording directory holds four files::
 
-    frames.log      CAN frames, can-utils ``candump -L`` format (firmware_sim.candump.write_log),
-                    five frames per sample (firmware_sim.codec), timestamps = mission time (POSIX UTC)
+    frames.log      CAN frames, can-utils ``candump -L`` format (hil.can.candump.write_log),
+                    five frames per sample (hil.can.codec), timestamps = mission time (POSIX UTC)
     truth.csv       header ``time_utc,x_m,y_m,z_m,vx_m_s,vy_m_s,vz_m_s``; one row per sample;
                     ISO-8601 UTC with milliseconds and ``Z``; J2000 position (m, 4 decimals) and
                     velocity (m/s, 7 decimals)
@@ -33,8 +33,12 @@ from typing import Any, TextIO
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from firmware_sim.candump import DEFAULT_CHANNEL, write_log
-from firmware_sim.codec import (
+from firmware_sim.faults import FaultInjector, FaultSpec
+from firmware_sim.fields import TruthField
+from firmware_sim.sensor import simulate_sensor, to_mag_samples
+from firmware_sim.truth import TRUTH_ATOL_M, propagate_truth
+from hil.can.candump import DEFAULT_CHANNEL, write_log
+from hil.can.codec import (
     DBC_PATH,
     FRAMES_PER_SAMPLE,
     MagSample,
@@ -42,10 +46,6 @@ from firmware_sim.codec import (
     TimedFrame,
     encode_stream,
 )
-from firmware_sim.faults import FaultInjector, FaultSpec
-from firmware_sim.fields import TruthField
-from firmware_sim.sensor import simulate_sensor, to_mag_samples
-from firmware_sim.truth import TRUTH_ATOL_M, propagate_truth
 from hil.errors import DataError
 from hil.scenario import Scenario, parse_scenario
 
@@ -183,7 +183,7 @@ def frames_with_faults(frames: Sequence[TimedFrame],
     """Inject ``spec`` into an existing (clean) frame sequence, e.g. a frames.log to be replayed.
 
     Frame-level faults act on the frames as they are.  When the spec has sample-level faults the
-    frames are first decoded into samples (:class:`~firmware_sim.codec.SampleAssembler`; a log that
+    frames are first decoded into samples (:class:`~hil.can.codec.SampleAssembler`; a log that
     does not decode cleanly is a :class:`~hil.errors.DataError`), then re-encoded with the faults,
     which gives the same frames as ``generate --faults`` would have.  Returns the frames and the
     injection counts per kind.

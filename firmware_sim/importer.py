@@ -34,7 +34,7 @@ bz_j2000_nT``
 **attitude** — optional except with body-frame fields:
 ``q0, q1, q2, q3``                 ``q_body_from_j2000``, scalar first, the bus convention
                                    (``v_body = codec.dcm_body_from_j2000(q) · v_J2000``)
-``status``                         optional integer Status bits (firmware_sim.codec.Status)
+``status``                         optional integer Status bits (hil.can.codec.Status)
 =================================  =========================================================
 
 With a J2000 or NEC field and a quaternion, the body-frame field sent is ``A(q) · b_J2000``; without
@@ -64,10 +64,10 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.interpolate import make_interp_spline
 
-from firmware_sim.codec import dcm_body_from_j2000
 from firmware_sim.generate import GenerateResult, sha256_file, write_recording
 from firmware_sim.sensor import to_mag_samples
 from firmware_sim.truth import truth_timescale
+from hil.can.codec import dcm_body_from_j2000
 from hil.errors import ConfigError, DataError
 from hil.physics.frames import itrf_to_j2000_matrix
 from hil.physics.gravity import load_gravity_field

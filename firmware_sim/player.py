@@ -15,7 +15,7 @@ On this machine the loop's timer granularity (epoll, 1 ms) is the floor of the l
 
 Decimation is by *samples*: ``decimate=5`` keeps every 5th sample with all of its frames (a 12 s
 recording becomes 60 s).  A sample begins at a frame for which ``new_sample(msg)`` is true,
-by default the MAG_TIME frame (``firmware_sim.codec.is_sample_start``).  ``start_offset_s``
+by default the MAG_TIME frame (``hil.can.codec.is_sample_start``).  ``start_offset_s``
 skips the samples that begin earlier than ``t_first + start_offset_s``.
 """
 
@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
 
-from firmware_sim.codec import is_sample_start
+from hil.can.codec import is_sample_start
 from hil.errors import ConfigError, TransportError
 
 __all__ = ["PlayProgress", "PlayStats", "TextProgress", "play", "play_log", "default_channel", "open_bus"]
@@ -95,7 +95,7 @@ async def play(frames: Iterable[tuple[float, Any]], bus: Any, speed: float = 1.0
     ----------
     frames : iterable of (t_s, can.Message)
         Recorded (mission) time [s] and the frame, in recording order (e.g.
-        :func:`firmware_sim.candump.read_messages`).  A sequence gives the progress a total.
+        :func:`hil.can.candump.read_messages`).  A sequence gives the progress a total.
     bus : can.BusABC (anything with ``send(msg)``)
     speed : float
         Replay speed factor (> 0); ``math.inf`` sends unpaced (yielding to the loop per frame).
@@ -234,7 +234,7 @@ def play_log(path: str | Path, interface: str = "udp_multicast", channel: str | 
              stream: TextIO | None = None, bus_kwargs: dict[str, Any] | None = None,
              **play_kwargs: Any) -> PlayStats:
     """Replay a ``candump -L`` file: open the bus, :func:`play` with a progress bar, close the bus."""
-    from firmware_sim.candump import read_messages
+    from hil.can.candump import read_messages
 
     frames = list(read_messages(path))
     bus = open_bus(interface, channel, **(bus_kwargs or {}))

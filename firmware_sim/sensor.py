@@ -12,7 +12,7 @@ For the true field b_J2000 (nT, J2000 axes) at N samples::
 The quaternion sent on the bus is the *nominal* attitude: the difference between A_true and A_nom
 is the attitude knowledge error a bias or vector filter meets (|B| is unchanged by it).
 
-Quaternion on the bus: the codec's convention (:func:`firmware_sim.codec.dcm_body_from_j2000`,
+Quaternion on the bus: the codec's convention (:func:`hil.can.codec.dcm_body_from_j2000`,
 Hamilton, ``A(q) = (q0² − |q_v|²) I + 2 q_v q_vᵀ + 2 q0 [q_v×]``), which is also the one of
 :mod:`hil.physics.attitude`; :func:`bus_quaternion` is :func:`hil.physics.attitude.matrix_to_quat`
 and tests/test_sensor.py checks ``dcm_body_from_j2000(q) == A_nom`` through a real encode/decode.
@@ -31,8 +31,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from firmware_sim.codec import MagSample, Status
 from firmware_sim.fields import rng_for
+from hil.can.codec import MagSample, Status
 from hil.physics.attitude import (
     matrix_to_quat,
     nadir_matrix_body_from_j2000,

@@ -193,7 +193,7 @@ def bench_scenario(scenario: Any, kind: str) -> Any:
 
 def _load_samples(frames_path: Path, n: int) -> list[Any]:
     """The first ``n`` samples the codec accepts from a ``frames.log``."""
-    from firmware_sim.codec import MagSample, SampleAssembler
+    from hil.can.codec import MagSample, SampleAssembler
     from hil.io.frames_source import iter_frames
 
     asm = SampleAssembler(timeout_s=None)
@@ -510,7 +510,7 @@ def _paced_send(bus: Any, frames: Sequence[tuple[float, Any]], speed: float,
 
 
 def _frames_of_samples(rec_dir: Path, n_samples: int) -> list[tuple[float, Any]]:
-    from firmware_sim.candump import read_messages
+    from hil.can.candump import read_messages
 
     out: list[tuple[float, Any]] = []
     for t_s, msg in read_messages(rec_dir / "frames.log"):

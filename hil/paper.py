@@ -580,13 +580,13 @@ def decimate_recording(src_dir: str | Path, dst_dir: str | Path, every: int,
                        scenario_toml: str | None = None) -> int:
     """Keep every ``every``-th sample of a recording (a 12 s recording becomes 60 s with ``every = 5``).
 
-    The samples are decoded (:class:`firmware_sim.codec.SampleAssembler`), every ``every``-th kept,
+    The samples are decoded (:class:`hil.can.codec.SampleAssembler`), every ``every``-th kept,
     given consecutive counters (as a sensor sampling at the longer interval would send them) and
     re-encoded; ``truth.csv`` keeps the matching rows (one per sample).  ``scenario_toml`` (text) is
     written as the new ``scenario.toml`` (default: a copy).  Returns the number of samples kept.
     """
-    from firmware_sim.candump import write_log
-    from firmware_sim.codec import MagSample, SampleAssembler, encode_stream
+    from hil.can.candump import write_log
+    from hil.can.codec import MagSample, SampleAssembler, encode_stream
     from hil.io.frames_source import iter_frames
 
     src, dst = Path(src_dir), Path(dst_dir)

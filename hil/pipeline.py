@@ -4,7 +4,7 @@
 :class:`Pipeline` object (SPEC §9 rule 4), so offline and live estimates are identical for the same
 frames.  The data flow of one frame::
 
-    on_frame(t_rx, id, data) ─▶ SampleAssembler (firmware_sim.codec: DLC, ID, CRC, counters,
+    on_frame(t_rx, id, data) ─▶ SampleAssembler (hil.can.codec: DLC, ID, CRC, counters,
          │                       NaN/saturation codes, quaternion norm, time-tag order)
          │                       └─ Reject ─▶ sinks.on_reject
          ▼  MagSample
@@ -21,8 +21,8 @@ comparison, zenoh and the progress bar are sinks.  The pipeline never sees the t
 Where each check lives (one place each)
 ---------------------------------------
 * Frame and sample integrity, NaN / saturated codes, STATUS bit 0, time tags equal to or earlier
-  than the last accepted one: the codec's :class:`~firmware_sim.codec.SampleAssembler`
-  (reason codes :class:`~firmware_sim.codec.RejectReason`).
+  than the last accepted one: the codec's :class:`~hil.can.codec.SampleAssembler`
+  (reason codes :class:`~hil.can.codec.RejectReason`).
 * STATUS flags that make a sample useless for the filter, an attitude the measurement model needs
   but the sample lacks: here, reasons :data:`STATUS_REJECTS` and ``"attitude_invalid"``.
 * Time order against the *filter*: the assembler's memory is not part of a snapshot, so after
@@ -93,7 +93,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from firmware_sim.codec import MagSample, Reject, SampleAssembler, Status
+from hil.can.codec import MagSample, Reject, SampleAssembler, Status
 from hil.errors import DataError, EstimationError, TransportError
 from hil.estimation.acquisition import ModeController
 from hil.estimation.tuning import orbit_period_s, resolve_filter_spec
@@ -171,7 +171,7 @@ class FrameRecord:
 
 @dataclass(frozen=True, slots=True)
 class SampleRecord:
-    """A sample the decoder accepted: the :class:`~firmware_sim.codec.MagSample`, its filter time
+    """A sample the decoder accepted: the :class:`~hil.can.codec.MagSample`, its filter time
     ``t_s`` (TT s since the epoch), the receive time of its last frame and a running index."""
 
     index: int
@@ -184,7 +184,7 @@ class SampleRecord:
 class RejectRecord:
     """An input the filter did not use, and why.
 
-    ``source``: ``"decoder"`` (codec :class:`~firmware_sim.codec.RejectReason`), ``"pipeline"``
+    ``source``: ``"decoder"`` (codec :class:`~hil.can.codec.RejectReason`), ``"pipeline"``
     (STATUS flags, attitude, time order against the filter), ``"filter"`` (prediction failed).
     ``t_mission``: the sample's time tag when known, else the mission time of the frame.
     """

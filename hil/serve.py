@@ -371,7 +371,7 @@ class ResumeGate:
     """
 
     def __init__(self, last_t_ms: int, max_pending: int = RESUME_GATE_MAX_PENDING) -> None:
-        from firmware_sim.codec import SampleAssembler
+        from hil.can.codec import SampleAssembler
 
         self.last_t_ms = int(last_t_ms)
         self.max_pending = int(max_pending)
@@ -384,7 +384,7 @@ class ResumeGate:
     def push(self, frame: Any) -> list[Any]:
         if self.open:
             return [frame]
-        from firmware_sim.codec import MagSample
+        from hil.can.codec import MagSample
 
         self._pending.append(frame)
         if frame.is_special and frame.message is not None:

@@ -38,7 +38,7 @@ def test_small_rotation_about_z_follows_bus_convention() -> None:
 
 
 def test_same_matrix_as_the_can_codec() -> None:
-    from firmware_sim.codec import dcm_body_from_j2000
+    from hil.can.codec import dcm_body_from_j2000
 
     q = _random_quats(100, 9)
     np.testing.assert_allclose(quat_to_matrix(q), dcm_body_from_j2000(q), atol=1e-15)

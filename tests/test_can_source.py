@@ -21,8 +21,8 @@ import can
 import numpy as np
 import pytest
 
-from firmware_sim.candump import write_log
-from firmware_sim.codec import MagSample, RejectReason, SampleAssembler, encode_sample, encode_stream
+from hil.can.candump import write_log
+from hil.can.codec import MagSample, RejectReason, SampleAssembler, encode_sample, encode_stream
 from hil.errors import ConfigError, TransportError
 from hil.io.can_source import CanBusConfig, CanSource, RxFrame, can_bus_config, parse_can_filters
 

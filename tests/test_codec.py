@@ -10,8 +10,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from firmware_sim import codec
-from firmware_sim.codec import (
+from hil.can import codec
+from hil.can.codec import (
     FIELD_LSB_NT,
     FIELD_MAX_NT,
     FRAME_IDS,

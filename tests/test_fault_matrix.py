@@ -41,9 +41,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from firmware_sim.candump import read_log, write_log
-from firmware_sim.codec import FRAME_SPACING_S, MagSample, SampleAssembler
 from firmware_sim.faults import FaultInjector
+from hil.can.candump import read_log, write_log
+from hil.can.codec import FRAME_SPACING_S, MagSample, SampleAssembler
 from hil.cli import main as hil_main
 from hil.estimate import estimate
 from hil.estimation.setup import build_filter

@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from firmware_sim.codec import (
+from firmware_sim.faults import BiasStep, FaultInjector, FaultSpec, Freeze, Jump, Rate
+from hil.can.codec import (
     FRAMES_PER_SAMPLE,
     MagSample,
     Reject,
@@ -16,7 +17,6 @@ from firmware_sim.codec import (
     TimedFrame,
     encode_stream,
 )
-from firmware_sim.faults import BiasStep, FaultInjector, FaultSpec, Freeze, Jump, Rate
 from hil.errors import ConfigError
 
 T0 = 946728000.0

@@ -41,7 +41,7 @@ import numpy as np
 import pytest
 from test_pipeline import EPOCH_UNIX, fake_bundle, make_samples, scenario_text
 
-from firmware_sim.codec import FRAMES_PER_SAMPLE, MagSample, RejectReason, encode_sample
+from hil.can.codec import FRAMES_PER_SAMPLE, MagSample, RejectReason, encode_sample
 from hil.errors import ConfigError
 from hil.pipeline import Pipeline, RejectRecord, Sink
 from hil.scenario import Scenario, load_scenario, parse_scenario

@@ -15,12 +15,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from firmware_sim.candump import read_log
 from firmware_sim.cli import main
-from firmware_sim.codec import DBC_PATH, MagSample, RejectReason, SampleAssembler
 from firmware_sim.generate import TRUTH_CSV_HEADER, generate, read_truth_csv
 from firmware_sim.importer import import_csv
 from firmware_sim.truth import truth_timescale
+from hil.can.candump import read_log
+from hil.can.codec import DBC_PATH, MagSample, RejectReason, SampleAssembler
 from hil.geomag import IGRFModel
 from hil.physics.frames import j2000_to_itrf_matrix
 from hil.scenario import load_scenario

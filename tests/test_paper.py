@@ -350,8 +350,8 @@ def test_aggregate_mean_spread_and_ratio() -> None:
 
 
 def test_decimate_recording_keeps_every_kth_sample_with_consecutive_counters(tmp_path: Path) -> None:
-    from firmware_sim.candump import write_log
-    from firmware_sim.codec import MagSample, SampleAssembler, encode_stream
+    from hil.can.candump import write_log
+    from hil.can.codec import MagSample, SampleAssembler, encode_stream
     from hil.io.frames_source import iter_frames
 
     t0 = 946728000.0

@@ -18,9 +18,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from firmware_sim.candump import write_log
-from firmware_sim.codec import MagSample, Status, dcm_body_from_j2000, encode_stream
 from firmware_sim.faults import FaultInjector
+from hil.can.candump import write_log
+from hil.can.codec import MagSample, Status, dcm_body_from_j2000, encode_stream
 from hil.estimation.state_layout import StateLayout
 from hil.estimation.ukf import FilterState, UnscentedKalmanFilter
 from hil.io.frames_source import iter_frames
@@ -390,7 +390,7 @@ def test_can_messages_feed_the_same_path() -> None:
     """The live path: python-can messages (error frames, extended IDs) into the same pipeline."""
     import can
 
-    from firmware_sim.candump import to_message
+    from hil.can.candump import to_message
 
     sc = parse_scenario(scenario_text())
     col = Collect()

@@ -20,9 +20,9 @@ import can
 import numpy as np
 import pytest
 
-from firmware_sim.candump import format_line, parse_line, read_log, read_messages, to_message, write_log
-from firmware_sim.codec import FRAMES_PER_SAMPLE, MagSample, TimedFrame, encode_stream
 from firmware_sim.player import PlayProgress, TextProgress, default_channel, play, play_log
+from hil.can.candump import format_line, parse_line, read_log, read_messages, to_message, write_log
+from hil.can.codec import FRAMES_PER_SAMPLE, MagSample, TimedFrame, encode_stream
 from hil.errors import ConfigError, DataError
 
 T0 = 1580000000.0
@@ -166,7 +166,7 @@ RECEIVER = textwrap.dedent("""
     import json, sys, time
     import can
     import can.interfaces.udp_multicast as udp
-    from firmware_sim.codec import SampleAssembler
+    from hil.can.codec import SampleAssembler
 
     port, n_expected, timeout_s, out = int(sys.argv[1]), int(sys.argv[2]), float(sys.argv[3]), sys.argv[4]
     bus = can.Bus(interface="udp_multicast", channel=udp.UdpMulticastBus.DEFAULT_GROUP_IPv6, port=port)

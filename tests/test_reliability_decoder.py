@@ -1,6 +1,6 @@
 """Reliability of the inputs (SPEC §8): property tests of the CAN sample decoder and the scenario reader.
 
-The decoder (:class:`firmware_sim.codec.SampleAssembler`) must never raise, whatever bytes, IDs,
+The decoder (:class:`hil.can.codec.SampleAssembler`) must never raise, whatever bytes, IDs,
 DLCs and times arrive, and must account for every frame.  The invariant it guarantees (read from its
 rules): each frame pushed ends in exactly one of
 
@@ -35,7 +35,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from firmware_sim.codec import (
+from hil.can.codec import (
     FRAME_IDS,
     FRAMES_PER_SAMPLE,
     MagSample,

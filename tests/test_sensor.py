@@ -12,14 +12,6 @@ import math
 import numpy as np
 from scipy.special import lpmv
 
-from firmware_sim.codec import (
-    MagSample,
-    RejectReason,
-    SampleAssembler,
-    Status,
-    dcm_body_from_j2000,
-    encode_stream,
-)
 from firmware_sim.fields import (
     INDUCTION_RATIO,
     crustal_coefficients,
@@ -33,6 +25,14 @@ from firmware_sim.fields import (
     rng_for,
 )
 from firmware_sim.sensor import bus_quaternion, nominal_attitude, simulate_sensor, to_mag_samples
+from hil.can.codec import (
+    MagSample,
+    RejectReason,
+    SampleAssembler,
+    Status,
+    dcm_body_from_j2000,
+    encode_stream,
+)
 from hil.geomag import IGRFModel
 from hil.geomag.igrf import field_spherical_nT
 from hil.physics.attitude import quat_to_matrix

@@ -76,9 +76,9 @@ def _expected(ledger: Counter[str]) -> Counter[str]:
 
 @pytest.fixture(scope="module")
 def faulty(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
-    from firmware_sim.candump import read_log, write_log
     from firmware_sim.faults import FaultSpec
     from firmware_sim.generate import frames_with_faults
+    from hil.can.candump import read_log, write_log
 
     d = tmp_path_factory.mktemp("faults")
     rec = make_recording(d)

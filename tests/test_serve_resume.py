@@ -339,7 +339,7 @@ def test_a_kill_before_the_first_sample_leaves_a_resumable_file(rec: Path, tmp_p
 def test_resume_gate_skips_done_samples_and_keeps_the_rest(rec: Path) -> None:
     import can
 
-    from firmware_sim.candump import read_log
+    from hil.can.candump import read_log
     from hil.io.can_source import RxFrame
     from hil.serve import ResumeGate
 

@@ -1,7 +1,7 @@
 """Frame sources for the pipeline: ``(t_rx, arbitration_id, data)`` events.
 
 Offline: a ``frames.log`` (can-utils ``candump -L``, parsed by the device's own reader
-:func:`firmware_sim.candump.read_log`, which shares the interface definition like the codec).  The
+:func:`hil.can.candump.read_log`, which shares the interface definition like the codec).  The
 log's timestamps are mission time, so a pipeline fed from it runs with ``rx_is_mission_time=True``.
 A live CAN source (python-can bus → the same events, or :meth:`hil.pipeline.Pipeline.on_can_message`)
 sits beside this one.
@@ -15,7 +15,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 from pathlib import Path
 
-from firmware_sim.candump import read_log
+from hil.can.candump import read_log
 from hil.errors import DataError
 
 __all__ = ["FrameEvent", "iter_frames", "count_frames"]

@@ -238,7 +238,7 @@ def encode_json(msg: dict[str, Any]) -> bytes:
 
 
 def _status_flags(status: int) -> list[str]:
-    from firmware_sim.codec import Status
+    from hil.can.codec import Status
 
     return [s.name or str(int(s)) for s in Status if status & s]
 

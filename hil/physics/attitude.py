@@ -1,6 +1,6 @@
 """Attitude kinematics: quaternions and the attitude models of the simulated spacecraft.
 
-Convention (the CAN bus's, ``firmware_sim/codec.py``, and everywhere in magnav-hil):
+Convention (the CAN bus's, ``hil/can/codec.py``, and everywhere in magnav-hil):
 ``q_body_from_j2000`` is a unit quaternion, scalar first ``[q0, q1, q2, q3]``, Hamilton product, such
 that a J2000 vector ``b_j2000`` has body-frame components ``b_body = q ⊗ b_j2000 ⊗ q* = A(q) b_j2000``:
 

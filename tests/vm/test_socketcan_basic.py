@@ -3,7 +3,7 @@
 These prove the transport the service relies on (SPEC §4): python-can's ``socketcan`` interface
 between two sockets, can-utils ``candump -L`` recording what python-can sent (and python-can reading
 that recording back), and ``canplayer -I FILE WRITE_IF=LOG_IF`` replaying a candump-format file,
-including the ``frames.log`` that ``firmware_sim.candump`` writes, onto vcan0.
+including the ``frames.log`` that ``hil.can.candump`` writes, onto vcan0.
 """
 
 from __future__ import annotations
@@ -139,7 +139,7 @@ def test_canplayer_maps_the_logged_interface() -> None:
 
 def test_firmware_sim_frames_log_replays_with_canplayer() -> None:
     """The ``frames.log`` writer of firmware_sim (SPEC §4) produces what canplayer replays."""
-    candump = pytest.importorskip("firmware_sim.candump")
+    candump = pytest.importorskip("hil.can.candump")
     out = out_dir("frames_log")
     frames = _frames()[:12]
     log = out / "frames.log"

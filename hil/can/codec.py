@@ -49,6 +49,8 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from hil.errors import DataError
+
 if TYPE_CHECKING:
     import cantools.database
 
@@ -164,8 +166,6 @@ def verify_dbc_layout(db: Any) -> None:
     Compared: frame ID, DLC 8, standard ID, the set of signal names, and per signal start bit,
     length, byte order (little-endian), signedness, scale and offset 0.
     """
-    from hil.errors import DataError
-
     problems: list[str] = []
     for fdef in FRAMES:
         try:
@@ -187,7 +187,7 @@ def verify_dbc_layout(db: Any) -> None:
             if got != want:
                 problems.append(f"{fdef.name}.{sd.name}: DBC {got} != codec {want}")
     if problems:
-        raise DataError("magnav.dbc and firmware_sim.codec disagree:\n  " + "\n  ".join(problems))
+        raise DataError("magnav.dbc and hil.can.codec disagree:\n  " + "\n  ".join(problems))
 
 
 # --------------------------------------------------------------------------------------------

@@ -22,7 +22,7 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any, TextIO
 
-from firmware_sim.codec import TimedFrame
+from hil.can.codec import TimedFrame
 from hil.errors import DataError
 
 __all__ = ["DEFAULT_CHANNEL", "format_line", "parse_line", "write_log", "read_log", "to_message",
