@@ -6,7 +6,7 @@ A recording directory holds four files::
                     five frames per sample (hil.can.codec), timestamps = mission time (POSIX UTC)
     truth.csv       header ``time_utc,x_m,y_m,z_m,vx_m_s,vy_m_s,vz_m_s``; one row per sample;
                     ISO-8601 UTC with milliseconds and ``Z``; J2000 position (m, 4 decimals) and
-                    velocity (m/s, 7 decimals)
+                    velocity (m/s, 7 decimals) (hil.truth_csv, the format's one writer and reader)
     scenario.toml   a byte copy of the input scenario
     manifest.json   tool version, scenario name, epoch, sample interval, counts, sha256 of the three
                     other files and of magnav.dbc, the truth models, the field pieces, the sensor,
@@ -48,24 +48,20 @@ from hil.can.codec import (
 )
 from hil.errors import DataError
 from hil.scenario import Scenario, parse_scenario
+from hil.truth_csv import write_truth_csv
 
 __all__ = [
     "GenerateResult",
     "generate",
     "write_recording",
     "frames_with_faults",
-    "write_truth_csv",
-    "read_truth_csv",
     "sha256_file",
     "tool_version",
-    "TRUTH_CSV_HEADER",
     "MANIFEST_FORMAT",
 ]
 
 FloatArray = NDArray[np.float64]
 
-#: Header line of truth.csv.
-TRUTH_CSV_HEADER = "time_utc,x_m,y_m,z_m,vx_m_s,vy_m_s,vz_m_s"
 #: ``format`` value of manifest.json (bumped when the layout changes).
 MANIFEST_FORMAT = "magnav-hil-recording/1"
 
@@ -92,41 +88,6 @@ def sha256_file(path: str | Path) -> str:
         for chunk in iter(lambda: fh.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()
-
-
-def write_truth_csv(path: str | Path, time_utc_iso: Sequence[str], r_j2000_m: ArrayLike,
-                    v_j2000_m_s: ArrayLike) -> int:
-    """Write truth.csv (module docstring); returns the number of rows."""
-    r = np.asarray(r_j2000_m, dtype=np.float64).reshape(-1, 3)
-    v = np.asarray(v_j2000_m_s, dtype=np.float64).reshape(-1, 3)
-    if not (len(time_utc_iso) == r.shape[0] == v.shape[0]):
-        raise ValueError("truth.csv: times, positions and velocities must have the same length")
-    lines = [TRUTH_CSV_HEADER]
-    lines += [f"{t},{x[0]:.4f},{x[1]:.4f},{x[2]:.4f},{w[0]:.7f},{w[1]:.7f},{w[2]:.7f}"
-              for t, x, w in zip(time_utc_iso, r, v, strict=True)]
-    with open(path, "w", encoding="ascii", newline="\n") as fh:
-        fh.write("\n".join(lines) + "\n")
-    return r.shape[0]
-
-
-def read_truth_csv(path: str | Path) -> tuple[list[str], FloatArray, FloatArray]:
-    """Read truth.csv: ``(time_utc strings, r_j2000_m (N, 3), v_j2000_m_s (N, 3))``."""
-    p = Path(path)
-    try:
-        lines = p.read_text(encoding="ascii").splitlines()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DataError(f"cannot read {p}: {exc}") from exc
-    if not lines or lines[0].strip() != TRUTH_CSV_HEADER:
-        raise DataError(f"{p}: first line must be {TRUTH_CSV_HEADER!r}")
-    rows = [ln.split(",") for ln in lines[1:] if ln.strip()]
-    try:
-        times = [r[0] for r in rows]
-        vals = np.array([r[1:7] for r in rows], dtype=np.float64)
-    except (ValueError, IndexError) as exc:
-        raise DataError(f"{p}: malformed row ({exc})") from exc
-    if vals.ndim != 2 or vals.shape[1] != 6:
-        raise DataError(f"{p}: every row needs 7 columns")
-    return times, np.ascontiguousarray(vals[:, :3]), np.ascontiguousarray(vals[:, 3:])
 
 
 @dataclass(frozen=True)

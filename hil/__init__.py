@@ -5,7 +5,7 @@ Layers (guarded by ``tests/test_layers.py``)::
     hil.physics     time & frames, gravity, atmosphere, ephemerides, SRP, forces, integrators
     hil.geomag      SHC reader, IGRF synthesis and its gradient
     hil.can         the CAN interface: magnav.dbc, codec, candump log (shared with the device)
-    hil.scenario    the scenario file; hil.errors
+    hil.scenario    the scenario file; hil.truth_csv the recording's truth.csv; hil.errors
     hil.estimation  sigma points, UKF, EKF, smoother, measurement models, gating
     hil.io          CAN receive, zenoh, MCAP, Rerun: adapters around the core
     hil.*           pipeline, serve, estimate, review, paper, bench, cli

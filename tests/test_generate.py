@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from firmware_sim.cli import main
-from firmware_sim.generate import TRUTH_CSV_HEADER, generate, read_truth_csv
+from firmware_sim.generate import generate
 from firmware_sim.importer import import_csv
 from firmware_sim.truth import truth_timescale
 from hil.can.candump import read_log
@@ -24,6 +24,7 @@ from hil.can.codec import DBC_PATH, MagSample, RejectReason, SampleAssembler
 from hil.geomag import IGRFModel
 from hil.physics.frames import j2000_to_itrf_matrix
 from hil.scenario import load_scenario
+from hil.truth_csv import TRUTH_CSV_HEADER, read_truth_csv
 
 ROOT = Path(__file__).resolve().parents[1]
 MAGSAT = ROOT / "scenarios" / "magsat-1980-02-02.toml"

@@ -6,7 +6,7 @@ dependency), and so does ``importlib.import_module("...")`` with a literal name.
 (1) ``hil`` never imports ``firmware_sim``: the dependency runs one way, device → estimator.  The CAN
     interface both sides share (DBC, codec, candump log) is ``hil.can``.
 (2) ``firmware_sim`` imports only hil's library layers: ``hil.physics``, ``hil.geomag``, ``hil.can``,
-    ``hil.scenario`` and ``hil.errors`` — never ``hil.estimation``, ``hil.io``,
+    ``hil.scenario``, ``hil.truth_csv`` and ``hil.errors`` — never ``hil.estimation``, ``hil.io``,
     the pipeline or a command module.
 (3) The library layers import, of ``hil``, only each other (and the package's data and JIT-cache
     helpers), so (2) holds transitively.
@@ -24,7 +24,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 #: hil's library layers: what firmware_sim may import.
-LIBRARY = ("hil.physics", "hil.geomag", "hil.can", "hil.scenario", "hil.errors")
+LIBRARY = ("hil.physics", "hil.geomag", "hil.can", "hil.scenario", "hil.truth_csv", "hil.errors")
 #: Package infrastructure the library layers may use besides each other (``hil/__init__`` imports the
 #: JIT-cache helper; ``hil.data`` locates the shipped data files).
 LIBRARY_SUPPORT = ("hil", "hil.data", "hil._jit_cache")

@@ -144,7 +144,8 @@ def test_progress_lines_and_quiet(magsat: Scenario) -> None:
 
 def test_truth_rows_inside_a_leap_second_are_skipped(tmp_path: Path) -> None:
     """1998-12-31T23:59:60Z exists in UTC but not in POSIX time: the row is left out, the rest is read."""
-    from hil.io.truth import TRUTH_CSV_HEADER, TruthTable
+    from hil.io.truth import TruthTable
+    from hil.truth_csv import TRUTH_CSV_HEADER
 
     rows = [TRUTH_CSV_HEADER, "1998-12-31T23:59:30.000Z,7000000,0,0,0,7500,0",
             "1998-12-31T23:59:60.000Z,7000000,7500,0,0,7500,0",

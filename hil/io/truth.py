@@ -7,7 +7,8 @@ Nothing here imports ``firmware_sim``; ``truth.csv`` is read as the file SPEC §
     time_utc,x_m,y_m,z_m,vx_m_s,vy_m_s,vz_m_s
     2000-01-01T12:00:00.000Z,6978137.0000,0.0000,0.0000,0.0000000,1085.1634000,7477.6770000
 
-(J2000 position in m, velocity in m/s, one row per sample).
+(J2000 position in m, velocity in m/s, one row per sample; the one reader and writer of the format
+are :mod:`hil.truth_csv`, shared with ``firmware_sim``).
 
 Lookup: the truth is on the sample grid, so a time tag normally matches a row exactly (by integer
 milliseconds); otherwise the state is the cubic Hermite interpolant of the two bracketing rows,
@@ -28,7 +29,6 @@ the 6×6 block (χ²₆).
 
 from __future__ import annotations
 
-import datetime as _dt
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -39,23 +39,12 @@ from numpy.typing import ArrayLike, NDArray
 
 from hil.errors import DataError
 from hil.pipeline import ErrorRecord, Sink, StateRecord, TruthRecord
+from hil.truth_csv import is_leap_second, parse_time_unix_ms, read_truth_csv
 
 FloatArray = NDArray[np.float64]
 
-__all__ = ["TRUTH_CSV_HEADER", "TruthTable", "TruthSink", "hermite_state", "state_error"]
+__all__ = ["TruthTable", "TruthSink", "hermite_state", "state_error"]
 
-TRUTH_CSV_HEADER = "time_utc,x_m,y_m,z_m,vx_m_s,vy_m_s,vz_m_s"
-_UNIX_EPOCH = _dt.datetime(1970, 1, 1, tzinfo=_dt.UTC)
-
-
-def _parse_iso_unix_ms(text: str) -> int:
-    """``YYYY-MM-DDTHH:MM:SS[.fff…]Z`` → POSIX milliseconds (rounded)."""
-    s = text.strip()
-    if not s.endswith("Z"):
-        raise ValueError(f"time {s!r} does not end in Z")
-    d = _dt.datetime.fromisoformat(s[:-1] + "+00:00")
-    delta = d - _UNIX_EPOCH
-    return (delta.days * 86400 + delta.seconds) * 1000 + round(delta.microseconds / 1000.0)
 
 
 def hermite_state(t: float, t0: float, r0: FloatArray, v0: FloatArray, t1: float, r1: FloatArray,
@@ -90,38 +79,19 @@ class TruthTable:
 
     @classmethod
     def from_csv(cls, path: str | Path) -> TruthTable:
-        """Read ``truth.csv``; a malformed file is a :class:`~hil.errors.DataError` naming the line.
+        """Read ``truth.csv`` (:func:`hil.truth_csv.read_truth_csv`); a malformed file is a
+        :class:`~hil.errors.DataError` naming the line.
 
         Rows inside a leap second (``…T23:59:60…Z``) are skipped: POSIX time, the time tags' scale, has
         no such instant, so no state can be compared with them."""
-        p = Path(path)
+        rows = read_truth_csv(path)
+        keep = [i for i, s in enumerate(rows.time_utc) if not is_leap_second(s)]
+        t = [parse_time_unix_ms(rows.time_utc[i]) for i in keep]
         try:
-            lines = p.read_text(encoding="ascii").splitlines()
-        except (OSError, UnicodeDecodeError) as exc:
-            raise DataError(f"cannot read truth file {p}: {exc}") from None
-        if not lines or lines[0].strip() != TRUTH_CSV_HEADER:
-            raise DataError(f"{p}: first line must be {TRUTH_CSV_HEADER!r}")
-        t: list[int] = []
-        vals: list[list[float]] = []
-        for k, ln in enumerate(lines[1:], 2):
-            if not ln.strip():
-                continue
-            parts = ln.split(",")
-            if parts[0][17:19] == "60":  # a leap second (23:59:60): POSIX time has no such instant
-                continue
-            try:
-                if len(parts) != 7:
-                    raise ValueError(f"{len(parts)} columns, expected 7")
-                t.append(_parse_iso_unix_ms(parts[0]))
-                vals.append([float(x) for x in parts[1:]])
-            except ValueError as exc:
-                raise DataError(f"{p}:{k}: {exc}") from None
-        a = np.array(vals, dtype=np.float64).reshape(-1, 6)
-        try:
-            return cls(np.array(t, dtype=np.int64), np.ascontiguousarray(a[:, :3]),
-                       np.ascontiguousarray(a[:, 3:]))
+            return cls(np.array(t, dtype=np.int64), np.ascontiguousarray(rows.r_j2000_m[keep]),
+                       np.ascontiguousarray(rows.v_j2000_m_s[keep]))
         except DataError as exc:
-            raise DataError(f"{p}: {exc}") from None
+            raise DataError(f"{Path(path)}: {exc}") from None
 
     @classmethod
     def from_arrays(cls, t_unix_utc_s: ArrayLike, r_j2000_m: ArrayLike, v_j2000_m_s: ArrayLike) -> TruthTable:
