@@ -33,7 +33,7 @@ bz_j2000_nT``
                                    position, nT (Swarm ``B_NEC``)
 **attitude** — optional except with body-frame fields:
 ``q0, q1, q2, q3``                 ``q_body_from_j2000``, scalar first, the bus convention
-                                   (``v_body = codec.dcm_body_from_j2000(q) · v_J2000``)
+                                   (``v_body = quat_to_matrix(q) · v_J2000``, hil.physics.attitude)
 ``status``                         optional integer Status bits (hil.can.codec.Status)
 =================================  =========================================================
 
@@ -67,8 +67,8 @@ from scipy.interpolate import make_interp_spline
 from firmware_sim.generate import GenerateResult, sha256_file, write_recording
 from firmware_sim.sensor import to_mag_samples
 from firmware_sim.truth import truth_timescale
-from hil.can.codec import dcm_body_from_j2000
 from hil.errors import ConfigError, DataError
+from hil.physics.attitude import quat_to_matrix
 from hil.physics.frames import itrf_to_j2000_matrix
 from hil.physics.gravity import load_gravity_field
 from hil.physics.orbits import cartesian_to_kepler
@@ -244,7 +244,7 @@ def read_import_csv(path: str | Path) -> ImportedData:
             if to_j2000 is None:
                 to_j2000 = itrf_to_j2000_matrix(times)
             b = np.einsum("kij,kj->ki", to_j2000, _nec_to_itrf(r_itrf, b))
-        b_body = np.einsum("kij,kj->ki", dcm_body_from_j2000(q), b) if has_q else b
+        b_body = np.einsum("kij,kj->ki", quat_to_matrix(q), b) if has_q else b
     status = np.zeros(len(rows), dtype=np.int64)
     if "status" in cols:
         try:
@@ -301,7 +301,7 @@ def import_csv(csv_path: str | Path, out_dir: str | Path, *, name: str | None = 
     from firmware_sim.sensor import SensorReadings
 
     readings = SensorReadings(data.b_body_nT, data.q_body_from_j2000, data.status, data.b_body_nT,
-                              dcm_body_from_j2000(data.q_body_from_j2000))
+                              quat_to_matrix(data.q_body_from_j2000))
     samples = to_mag_samples(data.t_unix_utc_s, readings)
     manifest: dict[str, Any] = {
         "source": "imported",

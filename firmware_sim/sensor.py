@@ -12,10 +12,11 @@ For the true field b_J2000 (nT, J2000 axes) at N samples::
 The quaternion sent on the bus is the *nominal* attitude: the difference between A_true and A_nom
 is the attitude knowledge error a bias or vector filter meets (|B| is unchanged by it).
 
-Quaternion on the bus: the codec's convention (:func:`hil.can.codec.dcm_body_from_j2000`,
-Hamilton, ``A(q) = (q0² − |q_v|²) I + 2 q_v q_vᵀ + 2 q0 [q_v×]``), which is also the one of
-:mod:`hil.physics.attitude`; :func:`bus_quaternion` is :func:`hil.physics.attitude.matrix_to_quat`
-and tests/test_sensor.py checks ``dcm_body_from_j2000(q) == A_nom`` through a real encode/decode.
+Quaternion on the bus: the codec's convention (:mod:`hil.can.codec`; Hamilton,
+``A(q) = (q0² − |q_v|²) I + 2 q_v q_vᵀ + 2 q0 [q_v×]``), whose one matrix function is
+:func:`hil.physics.attitude.quat_to_matrix`; :func:`bus_quaternion` is
+:func:`hil.physics.attitude.matrix_to_quat` and tests/test_sensor.py checks ``quat_to_matrix(q) == A_nom``
+through a real encode/decode.
 
 Randomness: ``numpy.random.default_rng([seed, stream])`` with the streams of
 :data:`firmware_sim.fields.STREAMS` ("noise", "attitude"), so the same seed gives the same numbers
@@ -59,7 +60,7 @@ def nominal_attitude(kind: str, r_j2000_m: ArrayLike, v_j2000_m_s: ArrayLike) ->
 
 
 def bus_quaternion(a_body_from_j2000: ArrayLike) -> FloatArray:
-    """Bus quaternion(s) (…, 4), scalar first, q0 ≥ 0, with ``codec.dcm_body_from_j2000(q) == A``."""
+    """Bus quaternion(s) (…, 4), scalar first, q0 ≥ 0, with ``quat_to_matrix(q) == A``."""
     return np.asarray(matrix_to_quat(a_body_from_j2000))
 
 

@@ -37,11 +37,25 @@ def test_small_rotation_about_z_follows_bus_convention() -> None:
     np.testing.assert_allclose(a @ [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], atol=1e-15)
 
 
-def test_same_matrix_as_the_can_codec() -> None:
-    from hil.can.codec import dcm_body_from_j2000
+def _hamilton(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    p0, pv, q0, qv = p[0], p[1:], q[0], q[1:]
+    return np.concatenate([[p0 * q0 - pv @ qv], p0 * qv + q0 * pv + np.cross(pv, qv)])
 
-    q = _random_quats(100, 9)
-    np.testing.assert_allclose(quat_to_matrix(q), dcm_body_from_j2000(q), atol=1e-15)
+
+def test_matrix_is_the_quaternion_sandwich_of_the_bus_convention() -> None:
+    """A(q) v = q ⊗ (0, v) ⊗ q* (Hamilton), the convention of the CAN codec's quaternion."""
+    qs = _random_quats(20, 9)
+    a = quat_to_matrix(qs)
+    assert a.shape == (20, 3, 3)
+    v = np.random.default_rng(4).normal(size=3)
+    for q, ai in zip(qs, a, strict=True):
+        conj = q * np.array([1, -1, -1, -1])
+        rotated = _hamilton(_hamilton(q, np.concatenate([[0.0], v])), conj)[1:]
+        np.testing.assert_allclose(ai @ v, rotated, atol=1e-13)
+        np.testing.assert_array_equal(quat_to_matrix(q), ai)  # one quaternion = one row of the batch
+    th = 0.3
+    az = quat_to_matrix([np.cos(th / 2), 0, 0, np.sin(th / 2)])
+    np.testing.assert_allclose(az @ [1.0, 0, 0], [np.cos(th), np.sin(th), 0], atol=1e-15)
 
 
 def test_nadir_frame() -> None:

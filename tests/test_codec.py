@@ -22,7 +22,6 @@ from hil.can.codec import (
     SampleAssembler,
     Status,
     crc8,
-    dcm_body_from_j2000,
     decode_frames,
     encode_sample,
     encode_stream,
@@ -249,30 +248,6 @@ def test_cantools_encode_is_decoded_by_fast_path() -> None:
 
 
 # --------------------------------------------------------------------------------------- quaternion
-
-
-def _hamilton(p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    p0, pv, q0, qv = p[0], p[1:], q[0], q[1:]
-    return np.concatenate([[p0 * q0 - pv @ qv], p0 * qv + q0 * pv + np.cross(pv, qv)])
-
-
-def test_dcm_matches_quaternion_sandwich_and_documented_example() -> None:
-    rng = np.random.default_rng(3)
-    qs = np.array([_unit_q(rng) for _ in range(20)])
-    a = dcm_body_from_j2000(qs)
-    assert a.shape == (20, 3, 3)
-    eye = np.broadcast_to(np.eye(3), (20, 3, 3))
-    np.testing.assert_allclose(a @ np.transpose(a, (0, 2, 1)), eye, atol=1e-14)
-    np.testing.assert_allclose(np.linalg.det(a), 1.0, atol=1e-14)
-    v = rng.normal(size=3)
-    for q, ai in zip(qs, a, strict=True):
-        conj = q * np.array([1, -1, -1, -1])
-        rotated = _hamilton(_hamilton(q, np.concatenate([[0.0], v])), conj)[1:]
-        np.testing.assert_allclose(ai @ v, rotated, atol=1e-13)
-        np.testing.assert_allclose(dcm_body_from_j2000(q), ai, atol=0)
-    th = 0.3
-    az = dcm_body_from_j2000([math.cos(th / 2), 0, 0, math.sin(th / 2)])
-    np.testing.assert_allclose(az @ [1.0, 0, 0], [math.cos(th), math.sin(th), 0], atol=1e-15)
 
 
 # ------------------------------------------------------------------------------------- assembler rules

@@ -20,10 +20,11 @@ import pytest
 
 from firmware_sim.faults import FaultInjector
 from hil.can.candump import write_log
-from hil.can.codec import MagSample, Status, dcm_body_from_j2000, encode_stream
+from hil.can.codec import MagSample, Status, encode_stream
 from hil.estimation.state_layout import StateLayout
 from hil.estimation.ukf import FilterState, UnscentedKalmanFilter
 from hil.io.frames_source import iter_frames
+from hil.physics.attitude import quat_to_matrix
 from hil.physics.time import PAPER_EOP_2000, Timescale
 from hil.pipeline import Pipeline, RejectRecord, Sink, StateRecord
 from hil.scenario import parse_scenario
@@ -99,7 +100,7 @@ class FakeMeasurement:
 
     def for_sample(self, q_body_from_j2000: np.ndarray) -> Any:
         if self.kind == "vector":
-            return BoundVector(dcm_body_from_j2000(q_body_from_j2000))
+            return BoundVector(quat_to_matrix(q_body_from_j2000))
         return BoundScalar()
 
 
@@ -140,7 +141,7 @@ def make_samples(n: int, interval_s: float = 10.0, seed: int = 3, status: dict[i
         ang = 0.01 * k
         q = np.array([math.cos(ang / 2), 0.3 * math.sin(ang / 2), 0.0, math.sqrt(0.91) * math.sin(ang / 2)])
         q /= np.linalg.norm(q)
-        b = dcm_body_from_j2000(q) @ (K_NT_PER_M * r[k]) + rng.normal(0.0, NOISE_NT, 3)
+        b = quat_to_matrix(q) @ (K_NT_PER_M * r[k]) + rng.normal(0.0, NOISE_NT, 3)
         st = (status or {}).get(k, 0)
         out.append(MagSample(k & 0xFF, EPOCH_UNIX + t[k], b, q, st))
     return out

@@ -30,7 +30,6 @@ from hil.can.codec import (
     RejectReason,
     SampleAssembler,
     Status,
-    dcm_body_from_j2000,
     encode_stream,
 )
 from hil.geomag import IGRFModel
@@ -117,7 +116,7 @@ def test_nadir_attitude_matches_the_quaternion_on_the_bus() -> None:
     got = [e for f in encode_stream(samples) for e in asm.push(f.arbitration_id, f.data, timestamp=f.t_s)]
     assert len(got) == n and all(isinstance(s, MagSample) for s in got)
     q = np.array([s.q_body_from_j2000 for s in got])  # type: ignore[union-attr]
-    a = dcm_body_from_j2000(q)  # the bus's own definition of the quaternion
+    a = quat_to_matrix(q)  # the project's one definition of the bus quaternion's matrix
     rh = r / np.linalg.norm(r, axis=1, keepdims=True)
     hh = np.cross(r, v)
     hh /= np.linalg.norm(hh, axis=1, keepdims=True)
@@ -129,10 +128,8 @@ def test_nadir_attitude_matches_the_quaternion_on_the_bus() -> None:
     # and the decoded field is A(q_bus) b_J2000 within the quantisation of q (1e-6 · 45 µT) and of b
     bb = np.array([s.b_body_nT for s in got])  # type: ignore[union-attr]
     np.testing.assert_allclose(bb, np.einsum("kij,kj->ki", a, b), atol=0.1)
-    # hil.physics.attitude reads the bus quaternion the same way (one convention in the project)
-    np.testing.assert_allclose(quat_to_matrix(q), a, atol=1e-6)
     a_nom = nominal_attitude("nadir", r, v)
-    np.testing.assert_allclose(dcm_body_from_j2000(bus_quaternion(a_nom)), a_nom, atol=1e-12)
+    np.testing.assert_allclose(quat_to_matrix(bus_quaternion(a_nom)), a_nom, atol=1e-12)
 
 
 def test_attitude_noise_changes_the_true_attitude_not_the_bus_quaternion_nor_the_magnitude() -> None:

@@ -32,7 +32,7 @@ Hamilton product, rotating J2000 vectors into the body frame::
     v_body = q ⊗ (0, v_J2000) ⊗ q*  =  A(q) · v_J2000,
     A(q) = (q0² − |q_v|²) I + 2 q_v q_vᵀ + 2 q0 [q_v×],   q_v = (q1, q2, q3)
 
-(see :func:`dcm_body_from_j2000`).  ``q`` and ``−q`` are the same attitude.
+(the matrix is :func:`hil.physics.attitude.quat_to_matrix`).  ``q`` and ``−q`` are the same attitude.
 """
 
 from __future__ import annotations
@@ -58,7 +58,7 @@ __all__ = [
     "DBC_PATH", "FRAMES", "FRAME_IDS", "FRAMES_PER_SAMPLE", "FRAME_SPACING_S", "FIELD_LSB_NT",
     "QUAT_LSB", "TIME_LSB_S", "FIELD_MAX_NT", "MagSample", "Status", "RejectReason", "Reject",
     "Event", "TimedFrame", "SampleAssembler", "crc8", "load_dbc", "verify_dbc_layout",
-    "encode_sample", "encode_stream", "decode_frames", "dcm_body_from_j2000", "is_sample_start",
+    "encode_sample", "encode_stream", "decode_frames", "is_sample_start",
 ]
 
 DBC_PATH = Path(__file__).with_name("magnav.dbc")
@@ -252,8 +252,8 @@ class MagSample:
         Measured magnetic field in the body frame [nT].
     q_body_from_j2000 : ndarray (4,)
         Attitude quaternion, scalar first, unit, rotating J2000 vectors into the body frame
-        (``v_body = A(q) v_J2000``, see :func:`dcm_body_from_j2000`).  NaN where the attitude is
-        unknown (then ``Status.ATTITUDE_INVALID`` must be set).
+        (``v_body = A(q) v_J2000``, see :func:`hil.physics.attitude.quat_to_matrix`).  NaN where the
+        attitude is unknown (then ``Status.ATTITUDE_INVALID`` must be set).
     status : Status
         Bit flags (:class:`Status`).
 
@@ -291,31 +291,6 @@ class MagSample:
             and bool(np.allclose(self.b_body_nT, other.b_body_nT, rtol=0, atol=b_tol_nT, equal_nan=True)) \
             and bool(np.allclose(self.q_body_from_j2000, other.q_body_from_j2000, rtol=0, atol=q_tol,
                                  equal_nan=True))
-
-
-def dcm_body_from_j2000(q: ArrayLike) -> NDArray[np.float64]:
-    """Direction-cosine matrix A(q) with ``v_body = A v_J2000`` for a scalar-first unit quaternion.
-
-    ``A = (q0² − |q_v|²) I + 2 q_v q_vᵀ + 2 q0 [q_v×]`` where ``[u×] v = u × v``; this is the
-    matrix of ``v ↦ q ⊗ v ⊗ q*`` (Hamilton).  Example: ``q = (cos θ/2, 0, 0, sin θ/2)`` gives
-    ``A x̂ = (cos θ, sin θ, 0)``.
-
-    Shapes: ``(4,) → (3, 3)`` or ``(N, 4) → (N, 3, 3)``.  ``q`` is not renormalised.
-    """
-    qa = np.asarray(q, dtype=np.float64)
-    q0, q1, q2, q3 = qa[..., 0], qa[..., 1], qa[..., 2], qa[..., 3]
-    a = np.empty(qa.shape[:-1] + (3, 3))
-    s = q0 * q0 - (q1 * q1 + q2 * q2 + q3 * q3)
-    a[..., 0, 0] = s + 2 * q1 * q1
-    a[..., 1, 1] = s + 2 * q2 * q2
-    a[..., 2, 2] = s + 2 * q3 * q3
-    a[..., 0, 1] = 2 * (q1 * q2 - q0 * q3)
-    a[..., 1, 0] = 2 * (q1 * q2 + q0 * q3)
-    a[..., 0, 2] = 2 * (q1 * q3 + q0 * q2)
-    a[..., 2, 0] = 2 * (q1 * q3 - q0 * q2)
-    a[..., 1, 2] = 2 * (q2 * q3 - q0 * q1)
-    a[..., 2, 1] = 2 * (q2 * q3 + q0 * q1)
-    return a
 
 
 # --------------------------------------------------------------------------------------------

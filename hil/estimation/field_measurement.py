@@ -3,7 +3,7 @@
 With M(t) the J2000→ITRF rotation of the filter's Earth-orientation model, A the attitude matrix
 body ← J2000 of the sample (:func:`hil.physics.attitude.quat_to_matrix` of the received
 ``q_body_from_j2000``: scalar first, Hamilton, ``v_body = A(q) v_J2000`` — the CAN codec's convention,
-:func:`hil.can.codec.dcm_body_from_j2000`), B_ITRF the IGRF main field (nT) at the sample's
+:mod:`hil.can.codec`), B_ITRF the IGRF main field (nT) at the sample's
 decimal year and b the bias states (body frame, nT; ``b = (b_x, 0, 0)`` for one bias)::
 
     scalar        h(x, t) = |B_ITRF(M r)|                 (m = 1; the attitude is not needed)
