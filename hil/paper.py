@@ -700,14 +700,15 @@ Windows = Sequence[tuple[str, tuple[float, float]]]
 
 
 def _stats(mcap: Path, arrays: dict[str, Any], windows: Windows) -> dict[str, Any]:
-    from hil.review import _json_safe, review_stats
+    from hil.io.jsonable import to_jsonable
+    from hil.review import review_stats
 
     out: dict[str, Any] = {}
     for name, win in windows:
         s = review_stats(mcap, win)
         s.pop("file", None)
         s["sigma_pos_mean_km"] = _window_mean(arrays["t_h"], arrays["sigma_pos_km"], win)
-        out[name] = _json_safe(s)
+        out[name] = to_jsonable(s)
     return out
 
 

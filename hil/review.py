@@ -271,17 +271,6 @@ def review_stats(path: str | Path, window_h: tuple[float, float] = DEFAULT_WINDO
     return out
 
 
-def _json_safe(obj: Any) -> Any:
-    """NaN/inf → None, recursively (JSON has no NaN)."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_safe(v) for v in obj]
-    return obj
-
-
 def _count(items: list[str]) -> dict[str, int]:
     d: dict[str, int] = {}
     for k in items:
@@ -459,7 +448,9 @@ def run(args: argparse.Namespace) -> int:
         else:
             st["figures"] = {k: str(v) for k, v in plot_review(args.mcap, args.plot, window).items()}
     if args.json:
-        print(json.dumps(_json_safe(st), allow_nan=False, default=str))
+        from hil.io.jsonable import to_jsonable
+
+        print(json.dumps(to_jsonable(st), allow_nan=False))
         return 0
     tail = "" if st["finished"] else "  (unfinished file: read up to its last chunk)"
     print(f"hil review: {st['file']}{tail}")

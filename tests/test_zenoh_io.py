@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 
 from hil.errors import ConfigError, TransportError
+from hil.io.jsonable import to_jsonable
 from hil.io.zenoh_io import (
     PAYLOAD_SCHEMA,
     ZenohSink,
@@ -29,7 +30,6 @@ from hil.io.zenoh_io import (
     decode_payload,
     encode_record,
     payload_schema,
-    to_jsonable,
     zenoh_config,
 )
 from hil.pipeline import StateRecord

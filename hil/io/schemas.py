@@ -33,6 +33,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from hil.estimation.lock import MODES
+from hil.io.jsonable import to_jsonable
 from hil.pipeline import (
     ErrorRecord,
     FrameRecord,
@@ -208,18 +209,6 @@ def _nums(a: ArrayLike) -> list[Any]:
     return out
 
 
-def _clean(obj: Any) -> Any:
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _clean(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_clean(v) for v in obj]
-    if isinstance(obj, np.generic):
-        return _clean(obj.item())
-    return obj
-
-
 def _enc_hook(obj: Any) -> Any:
     """What msgspec does not encode natively: numpy scalars and arrays (as their Python values)."""
     if isinstance(obj, (np.generic, np.ndarray)):
@@ -298,7 +287,8 @@ def residual_message(rec: ResidualRecord) -> tuple[int, dict[str, Any]]:
         "S": _nums(r.S), "S_nominal": _nums(r.S_nominal), "nis": _f(r.nis), "nis_nominal": _f(r.nis_nominal),
         "dof": int(r.dof), "accepted": bool(r.accepted), "reason": str(r.reason),
         "threshold": _f(r.threshold),
-        "repairs": _clean(repairs), "constrained": bool(r.constrained), "sigma_points": str(r.sigma_points),
+        "repairs": to_jsonable(repairs), "constrained": bool(r.constrained),
+        "sigma_points": str(r.sigma_points),
         "acquisition": rec.acquisition, "underweight_p": rec.underweight_p,
         "innovation_scale": rec.innovation_scale, "mode": rec.mode}
 
@@ -331,7 +321,8 @@ def health_message(rec: HealthRecord) -> tuple[int, dict[str, Any]]:
         "timestamp": timestamp(t), "time_utc": iso_utc(t) if math.isfinite(t) else None, "event": rec.event,
         "counters": dict(rec.counters), "rejects": dict(rec.rejects), "gate_rejects": dict(rec.gate_rejects),
         "repairs": dict(rec.repairs), "flagged": dict(rec.flagged), "acquisition": rec.acquisition,
-        "transitions": _clean([tr.to_dict() for tr in rec.transitions]),
-        "latency_ms": _clean(dict(rec.latency_ms)), "latency_total_ms": _clean(dict(rec.latency_total_ms)),
+        "transitions": to_jsonable([tr.to_dict() for tr in rec.transitions]),
+        "latency_ms": to_jsonable(dict(rec.latency_ms)),
+        "latency_total_ms": to_jsonable(dict(rec.latency_total_ms)),
         "sink_errors": rec.sink_errors, "wall_elapsed_s": rec.wall_elapsed_s, "mode": rec.mode,
-        "mode_counts": dict(rec.mode_counts), "mode_events": _clean(list(rec.mode_events))}
+        "mode_counts": dict(rec.mode_counts), "mode_events": to_jsonable(list(rec.mode_events))}

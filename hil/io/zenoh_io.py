@@ -22,9 +22,10 @@ the JSON Schema: the MCAP topic's schema with ``pub`` added)::
 
 ``seq`` counts puts per kind from 0 (a gap at a subscriber = a sample dropped on the way);
 ``t_unix_s`` is the wall-clock time of the put (POSIX s), for latency measurements.  Encoding
-rules for mappings (:func:`to_jsonable`): numpy arrays → nested lists, numpy scalars → numbers, NaN/±inf →
-``null`` (JSON has no NaN), ``datetime`` → ISO-8601 with ``Z``, enums → their value, dataclasses
-and mappings → objects, bytes → lower-case hex string, anything else → ``str()``.
+rules for mappings (:func:`hil.io.jsonable.to_jsonable`): numpy arrays → nested lists, numpy
+scalars → numbers, NaN/±inf → ``null`` (JSON has no NaN), ``datetime`` → ISO-8601 with ``Z``, enums →
+their value, dataclasses and mappings → objects, bytes → lower-case hex string, anything else →
+``str()``.
 
 **One priority for every kind.**  Zenoh keeps the order of puts only within a priority: a health
 record on a lower priority than the states reached a subscriber after later states (measured: with
@@ -70,9 +71,6 @@ Example (two sessions in one process)::
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import datetime as _dt
-import enum
 import json
 import logging
 import math
@@ -83,15 +81,15 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import zenoh
 
 from hil.errors import ConfigError, TransportError
+from hil.io.jsonable import to_jsonable
 
 __all__ = [
     "DEFAULT_ENDPOINT", "DEFAULT_LISTEN", "DEFAULT_CONNECT_WATCH", "KINDS", "PAYLOAD_SCHEMA", "ENCODING",
     "ZenohSink", "ZenohWatcher", "zenoh_config", "open_session", "key_for", "latest_key", "alive_key",
-    "check_spacecraft", "spacecraft_of_key", "encode_record", "decode_payload", "to_jsonable",
+    "check_spacecraft", "spacecraft_of_key", "encode_record", "decode_payload",
     "record_to_dict", "payload_schema", "asks_for_tls",
     "add_zenoh_arguments", "config_from_args",
 ]
@@ -158,42 +156,6 @@ def spacecraft_of_key(key: str | zenoh.KeyExpr) -> str:
 
 
 # ------------------------------------------------------------------ payload encoding
-
-
-def to_jsonable(obj: Any) -> Any:
-    """Convert a record into plain JSON types (see the module docstring for the rules).
-
-    NaN and ±inf become ``None`` because strict JSON cannot carry them.
-    """
-    if obj is None or isinstance(obj, (bool, str, int)):
-        return obj
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, Mapping):
-        return {str(k): to_jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, np.ndarray):
-        if obj.dtype.kind in "iub" or (obj.dtype.kind == "f" and np.isfinite(obj).all()):
-            return obj.tolist()  # fast path: plain numbers, nothing to replace
-        return to_jsonable(obj.tolist())
-    if isinstance(obj, np.generic):
-        return to_jsonable(obj.item())
-    if isinstance(obj, (list, tuple)):
-        return [to_jsonable(v) for v in obj]
-    if isinstance(obj, enum.Enum):
-        return to_jsonable(obj.value)
-    if isinstance(obj, _dt.datetime):
-        if obj.tzinfo is not None:
-            obj = obj.astimezone(_dt.UTC).replace(tzinfo=None)
-        return obj.isoformat() + "Z"
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return to_jsonable({f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)})
-    if isinstance(obj, (bytes, bytearray, memoryview)):
-        return bytes(obj).hex()
-    if hasattr(obj, "_asdict"):  # NamedTuple
-        return to_jsonable(obj._asdict())
-    if isinstance(obj, (set, frozenset)):
-        return [to_jsonable(v) for v in sorted(obj, key=str)]
-    return str(obj)
 
 
 #: kind → (MCAP topic whose message builder and JSON schema the payload reuses, builder name)
