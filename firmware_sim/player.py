@@ -25,7 +25,7 @@ import asyncio
 import math
 import sys
 import time
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Awaitable, Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
@@ -88,7 +88,9 @@ def _select(frames: Iterable[tuple[float, Any]], start_offset_s: float, decimate
 async def play(frames: Iterable[tuple[float, Any]], bus: Any, speed: float = 1.0, start_offset_s: float = 0.0,
                decimate: int = 1, progress: Callable[[PlayProgress], None] | None = None, *,
                max_lateness_s: float = 0.25, progress_interval_s: float = 0.25,
-               new_sample: Callable[[Any], bool] | None = None, max_send_retries: int = 50) -> PlayStats:
+               new_sample: Callable[[Any], bool] | None = None, max_send_retries: int = 50,
+               clock: Callable[[], float] = time.monotonic,
+               sleep: Callable[[float], Awaitable[Any]] = asyncio.sleep) -> PlayStats:
     """Send ``(t_s, can.Message)`` frames on ``bus`` keeping the recorded spacing divided by ``speed``.
 
     Parameters
@@ -107,6 +109,9 @@ async def play(frames: Iterable[tuple[float, Any]], bus: Any, speed: float = 1.0
         Called about every ``progress_interval_s`` and once at the end (``done=True``).
     max_lateness_s : float
         Bound on lateness before the schedule is re-anchored (no backlog bursts).
+    clock, sleep : callable
+        The time source [s] and the coroutine that waits (``time.monotonic`` and ``asyncio.sleep``);
+        a test passes a virtual clock to check the schedule exactly, independent of machine load.
     """
     if not speed > 0:
         raise ConfigError(f"speed must be > 0, got {speed}", key="speed")
@@ -124,7 +129,6 @@ async def play(frames: Iterable[tuple[float, Any]], bus: Any, speed: float = 1.0
         selected = list(selected)
         total = len(selected)
     unpaced = math.isinf(speed)
-    clock = time.monotonic
     t_start = clock()
     anchor: float | None = None
     t_first = 0.0
@@ -136,7 +140,7 @@ async def play(frames: Iterable[tuple[float, Any]], bus: Any, speed: float = 1.0
         if anchor is None:
             anchor, t_first = clock(), t_s
         if unpaced:
-            await asyncio.sleep(0)
+            await sleep(0)
             late = 0.0
         else:
             target = anchor + (t_s - t_first) / speed
@@ -148,7 +152,7 @@ async def play(frames: Iterable[tuple[float, Any]], bus: Any, speed: float = 1.0
                 target = new_target
                 reanchors += 1
             if target > now:
-                await asyncio.sleep(target - now)
+                await sleep(target - now)
                 now = clock()
             late = now - target
         for attempt in range(max_send_retries + 1):
@@ -159,7 +163,7 @@ async def play(frames: Iterable[tuple[float, Any]], bus: Any, speed: float = 1.0
                 if attempt == max_send_retries:
                     raise TransportError(f"bus.send failed {attempt + 1} times: {exc}") from exc
                 retries += 1
-                await asyncio.sleep(0.001)
+                await sleep(0.001)
         t_sent_prev, t_prev = clock(), t_s
         sent += 1
         late_sum += late

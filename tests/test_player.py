@@ -1,4 +1,10 @@
-"""frames.log (candump -L) writing/reading and paced replay, including a real cross-process bus."""
+"""frames.log (candump -L) writing/reading and paced replay, including a real cross-process bus.
+
+The pacing is checked on a virtual clock (:class:`VirtualClock`, passed to :func:`play` as ``clock`` and
+``sleep``): the send times are then the schedule the player computes, exactly, whatever the load on
+the machine.  The real-bus test checks what arrives (every frame, in order, unchanged, decoded) and
+prints the measured spacing as a figure, without asserting it.
+"""
 
 from __future__ import annotations
 
@@ -20,7 +26,7 @@ import can
 import numpy as np
 import pytest
 
-from firmware_sim.player import PlayProgress, TextProgress, default_channel, play, play_log
+from firmware_sim.player import PlayProgress, PlayStats, TextProgress, default_channel, play, play_log
 from hil.can.candump import format_line, parse_line, read_log, read_messages, to_message, write_log
 from hil.can.codec import FRAMES_PER_SAMPLE, MagSample, TimedFrame, encode_stream
 from hil.errors import ConfigError, DataError
@@ -34,17 +40,36 @@ def samples(n: int, dt_s: float = 12.0, t0: float = T0) -> list[MagSample]:
             for i in range(n)]
 
 
-class ListBus:
-    """A bus stand-in recording (monotonic send time, message)."""
+class VirtualClock:
+    """Time that passes only when the player sleeps (or a :class:`ListBus` stalls)."""
 
-    def __init__(self, slow_at: int | None = None, slow_s: float = 0.0) -> None:
+    def __init__(self, t0: float = 1000.0) -> None:
+        self.t = t0
+
+    def __call__(self) -> float:
+        return self.t
+
+    async def sleep(self, dt: float) -> None:
+        self.t += max(dt, 0.0)
+        await asyncio.sleep(0)
+
+
+class ListBus:
+    """A bus stand-in recording (send time on ``clock``, message); a send can stall ``slow_s``."""
+
+    def __init__(self, clock: VirtualClock | None = None, slow_at: int | None = None,
+                 slow_s: float = 0.0) -> None:
+        self.clock = clock or VirtualClock()
         self.sent: list[tuple[float, Any]] = []
         self.slow_at, self.slow_s = slow_at, slow_s
 
     def send(self, msg: Any, timeout: float | None = None) -> None:
         if len(self.sent) == self.slow_at:
-            time.sleep(self.slow_s)
-        self.sent.append((time.monotonic(), msg))
+            self.clock.t += self.slow_s
+        self.sent.append((self.clock(), msg))
+
+    def play(self, frames: list[tuple[float, Any]], **kwargs: Any) -> PlayStats:
+        return asyncio.run(play(frames, self, clock=self.clock, sleep=self.clock.sleep, **kwargs))
 
 
 # ------------------------------------------------------------------------------------------- candump
@@ -111,27 +136,30 @@ def test_can_utils_parses_frames_log(tmp_path: Path) -> None:
 def test_decimate_by_samples_and_start_offset() -> None:
     frames = [(f.t_s, to_message(f)) for f in encode_stream(samples(40))]
     bus = ListBus()
-    stats = asyncio.run(play(frames, bus, speed=math.inf, decimate=5))
+    stats = bus.play(frames, speed=math.inf, decimate=5)
     assert stats.sent == 8 * FRAMES_PER_SAMPLE and stats.skipped == 32 * FRAMES_PER_SAMPLE
     counters = [m.data[0] for _, m in bus.sent]
     assert counters == [c for c in range(0, 40, 5) for _ in range(FRAMES_PER_SAMPLE)]
     assert [m.arbitration_id for _, m in bus.sent[:5]] == [0x101, 0x102, 0x103, 0x104, 0x105]
     bus2 = ListBus()
-    asyncio.run(play(frames, bus2, speed=math.inf, start_offset_s=12.0 * 10 - 1e-3, decimate=2))
+    bus2.play(frames, speed=math.inf, start_offset_s=12.0 * 10 - 1e-3, decimate=2)
     assert sorted({m.data[0] for _, m in bus2.sent}) == list(range(10, 40, 2))
 
 
-def test_paced_spacing_progress_and_validation() -> None:
+def test_paced_schedule_progress_and_validation() -> None:
+    """Each frame goes out at T0 + (t_k − t_first)/speed: the recorded spacing, divided by the speed."""
     frames = [(f.t_s, to_message(f)) for f in encode_stream(samples(11, dt_s=2.0))]
     bus = ListBus()
     reports: list[PlayProgress] = []
-    stats = asyncio.run(play(frames, bus, speed=100.0, progress=reports.append, progress_interval_s=0.05))
+    stats = bus.play(frames, speed=100.0, progress=reports.append, progress_interval_s=0.05)
     t = np.array([s for s, _ in bus.sent])
-    starts = t[::FRAMES_PER_SAMPLE] - t[0]
-    err = starts - 0.02 * np.arange(11)
-    assert np.median(np.abs(err)) <= 2e-3 and np.all(err > -1e-3), err  # never early, typically ≤ 2 ms late
-    assert stats.sent == 55 and stats.lateness_mean_s < 5e-3
+    schedule = (np.array([t_s for t_s, _ in frames]) - frames[0][0]) / 100.0
+    np.testing.assert_allclose(t - t[0], schedule, rtol=0, atol=1e-9)
+    assert [m for _, m in bus.sent] == [m for _, m in frames]  # in recording order
+    assert stats.sent == 55 and stats.reanchors == 0 and stats.lateness_max_s <= 1e-9
+    assert stats.elapsed_s == pytest.approx(schedule[-1], abs=1e-9)
     assert reports and reports[-1].done and reports[-1].sent == 55 and reports[-1].total == 55
+    assert [r.sent for r in reports] == sorted(r.sent for r in reports) and len(reports) > 2
     with pytest.raises(ConfigError):
         asyncio.run(play(frames, bus, speed=0.0))
     with pytest.raises(ConfigError):
@@ -143,10 +171,11 @@ def test_lateness_is_bounded_by_reanchoring() -> None:
     frames = [(0.1 * i, can.Message(arbitration_id=0x101, data=bytes(8), is_extended_id=False))
               for i in range(8)]
     bus = ListBus(slow_at=3, slow_s=0.3)
-    stats = asyncio.run(play(frames, bus, speed=1.0, max_lateness_s=0.1, new_sample=lambda m: True))
-    assert stats.reanchors == 1
+    stats = bus.play(frames, speed=1.0, max_lateness_s=0.1, new_sample=lambda m: True)
+    assert stats.reanchors == 1 and stats.sent == 8
     gaps = np.diff([s for s, _ in bus.sent])
-    np.testing.assert_allclose(np.delete(gaps, 2), 0.1, atol=0.01)  # gap 2 holds the stall
+    assert gaps[2] == pytest.approx(0.4)  # the fourth frame's send stalled 0.3 s
+    np.testing.assert_allclose(np.delete(gaps, 2), 0.1, rtol=0, atol=1e-9)  # then the spacing resumes
 
 
 def test_text_progress_output() -> None:
@@ -234,23 +263,19 @@ def test_play_log_over_udp_multicast_to_another_process(tmp_path: Path) -> None:
             if proc.poll() is None:
                 proc.kill()
                 proc.wait(timeout=5)
-    assert stats.sent == len(frames) and stats.reanchors == 0
+    assert stats.sent == len(frames)
     assert "fr/s" in progress.getvalue()
     got = json.loads(result.read_text())
     # every frame, in order, unchanged; decoded into every sample with no reject
     received = [(fid, bytes.fromhex(h)) for _, fid, h in got["frames"]]
     assert received == [(f.arbitration_id, f.data) for f in frames]
     assert got["n_samples"] == n_samples and got["rejects"] == {}
-    # spacing = recorded spacing / speed (receive timestamps of the kernel)
+    # the pacing as measured at the receiver (kernel receive stamps): a figure, not a check, since
+    # it depends on the load of the machine; the schedule itself is checked on the virtual clock above
     rx = np.array([t for t, _, _ in got["frames"]])
-    want = np.diff([f.t_s for f in frames]) / speed
-    err = np.diff(rx) - want
-    assert np.percentile(np.abs(err), 99) <= 5e-3, err
-    assert np.median(np.abs(err)) <= 2e-3
-    # no drift: each frame's offset from the ideal schedule stays within a few ms of the typical one
-    t_rec = np.array([f.t_s for f in frames])
-    offset = (rx - rx[0]) - (t_rec - t_rec[0]) / speed
-    assert np.percentile(np.abs(offset - np.median(offset)), 99) <= 5e-3, offset
+    err = np.diff(rx) - np.diff([f.t_s for f in frames]) / speed
+    print(f"udp_multicast replay: spacing error median {1e3 * np.median(np.abs(err)):.2f} ms, "
+          f"p99 {1e3 * np.percentile(np.abs(err), 99):.2f} ms, re-anchors {stats.reanchors}")
 
 
 def test_read_messages_feeds_play(tmp_path: Path) -> None:
