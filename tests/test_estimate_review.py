@@ -8,8 +8,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from test_mcap_rerun import write_truth_csv
-from test_pipeline import Collect, fake_bundle, make_samples, scenario_text, write_frames
+from conftest import Collect, fake_bundle, make_samples, scenario_text, write_frames, write_truth_csv
 
 from hil.cli import main
 from hil.io.frames_source import iter_frames

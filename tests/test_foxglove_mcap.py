@@ -8,9 +8,8 @@ from typing import Any
 
 import numpy as np
 import pytest
+from conftest import Collect, fake_bundle, make_samples, scenario_text, write_frames, write_truth_csv
 from jsonschema import Draft202012Validator
-from test_mcap_rerun import write_truth_csv
-from test_pipeline import Collect, fake_bundle, make_samples, scenario_text, write_frames
 
 from hil.io.foxglove_channels import FOXGLOVE_TOPICS, TRAIL_CHUNK
 from hil.io.frames_source import iter_frames

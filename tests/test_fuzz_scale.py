@@ -39,7 +39,7 @@ from typing import Any
 import can
 import numpy as np
 import pytest
-from test_pipeline import EPOCH_UNIX, fake_bundle, make_samples, scenario_text
+from conftest import EPOCH_UNIX, fake_bundle, make_samples, scenario_text
 
 from hil.can.codec import FRAMES_PER_SAMPLE, MagSample, RejectReason, encode_sample
 from hil.errors import ConfigError

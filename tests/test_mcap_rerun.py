@@ -12,8 +12,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from jsonschema import Draft202012Validator
-from test_pipeline import (
+from conftest import (
     EPOCH_UNIX,
     Collect,
     fake_bundle,
@@ -21,12 +20,14 @@ from test_pipeline import (
     scenario_text,
     truth_rv,
     write_frames,
+    write_truth_csv,
 )
+from jsonschema import Draft202012Validator
 
 from hil.io.frames_source import iter_frames
 from hil.io.mcap_sink import McapSink, read_mcap, read_topics
 from hil.io.rerun_sink import ERROR_ENTITIES, TIME_SERIES_VIEWS, TIMELINE, RerunSink
-from hil.io.schemas import SCHEMAS, TOPICS, iso_utc
+from hil.io.schemas import SCHEMAS, TOPICS
 from hil.io.truth import TruthSink, TruthTable
 from hil.physics.orbits import to_rsw
 from hil.pipeline import Pipeline
@@ -36,13 +37,6 @@ from hil.scenario import parse_scenario
 N = 120
 
 
-def write_truth_csv(path: Path, n: int, interval_s: float = 10.0) -> None:
-    t = np.arange(n) * interval_s
-    r, v = truth_rv(t)
-    lines = ["time_utc,x_m,y_m,z_m,vx_m_s,vy_m_s,vz_m_s"]
-    lines += [f"{iso_utc(EPOCH_UNIX + tk)},{a[0]:.4f},{a[1]:.4f},{a[2]:.4f},{b[0]:.7f},{b[1]:.7f},{b[2]:.7f}"
-              for tk, a, b in zip(t, r, v, strict=True)]
-    path.write_text("\n".join(lines) + "\n")
 
 
 @pytest.fixture(scope="module")
@@ -133,7 +127,7 @@ def test_error_topic_matches_truth_difference(run_files: dict[str, Any]) -> None
 SIGKILL_CHILD = textwrap.dedent("""
     import sys, time
     sys.path.insert(0, {tests!r})
-    from test_pipeline import fake_bundle, scenario_text
+    from conftest import fake_bundle, scenario_text
     from hil.io.frames_source import iter_frames
     from hil.io.mcap_sink import McapSink
     from hil.pipeline import Pipeline

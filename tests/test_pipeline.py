@@ -10,184 +10,26 @@ tests/test_mcap_rerun.py and tests/test_estimate_review.py.
 from __future__ import annotations
 
 import json
-import math
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
+from conftest import (
+    EPOCH_UNIX,
+    Collect,
+    FakeBundle,
+    fake_bundle,
+    make_samples,
+    scenario_text,
+    truth_rv,
+    write_frames,
+)
 
-from firmware_sim.faults import FaultInjector
-from hil.can.candump import write_log
-from hil.can.codec import MagSample, Status, encode_stream
-from hil.estimation.state_layout import StateLayout
-from hil.estimation.ukf import FilterState, UnscentedKalmanFilter
+from hil.can.codec import Status, encode_stream
 from hil.io.frames_source import iter_frames
-from hil.physics.attitude import quat_to_matrix
-from hil.physics.time import PAPER_EOP_2000, Timescale
-from hil.pipeline import Pipeline, RejectRecord, Sink, StateRecord
+from hil.pipeline import Pipeline, RejectRecord, StateRecord
 from hil.scenario import parse_scenario
-
-EPOCH = "2000-01-01T12:00:00Z"
-EPOCH_UNIX = 946728000.0
-#: "field" gain of the fake: b_J2000 = K r  [nT/m]
-K_NT_PER_M = 1e-3
-NOISE_NT = 1.0
-R0_M = np.array([7.0e6, 1.0e5, -2.0e5])
-V0_M_S = np.array([10.0, 7500.0, 30.0])
-
-
-def scenario_text(name: str = "fake", *, measurement: str = "vector", acquisition: bool = False,
-                  extra: str = "", duration_h: float = 2.0, interval_s: float = 10.0) -> str:
-    return f"""
-name = "{name}"
-epoch = "{EPOCH}"
-duration_h = {duration_h}
-sample_interval_s = {interval_s}
-[orbit]
-perigee_altitude_km = 600.0
-inclination_deg = 98.3
-[filter]
-tuning = "paper"
-measurement = "{measurement}"
-measurement_noise_nT = {NOISE_NT}
-acquisition = {"true" if acquisition else "false"}
-{extra}
-"""
-
-
-# ------------------------------------------------------------------------------ the fake bundle
-class CVProcess:
-    """r₁ = r + v dt + ½ w dt², v₁ = v + w dt (acceleration w held over the interval)."""
-
-    def __init__(self, sigma_acc_m_s2: float) -> None:
-        self.sigma = sigma_acc_m_s2
-
-    def propagate(self, x: np.ndarray, w: np.ndarray, t0_s: float, t1_s: float) -> np.ndarray:
-        dt = t1_s - t0_s
-        out = np.array(x, dtype=float)
-        out[:, 0:3] = x[:, 0:3] + x[:, 3:6] * dt + 0.5 * w * dt * dt
-        out[:, 3:6] = x[:, 3:6] + w * dt
-        return out
-
-    def process_noise_cov(self, t0_s: float, t1_s: float, x: np.ndarray | None = None) -> np.ndarray:
-        return np.eye(3) * self.sigma**2
-
-
-class BoundVector:
-    def __init__(self, A: np.ndarray) -> None:
-        self.A = A
-
-    def predict(self, x: np.ndarray, t_s: float) -> np.ndarray:
-        return (K_NT_PER_M * x[:, 0:3]) @ self.A.T
-
-    def measurement_noise_cov(self, t_s: float) -> np.ndarray:
-        return np.eye(3) * NOISE_NT**2
-
-
-class BoundScalar:
-    def predict(self, x: np.ndarray, t_s: float) -> np.ndarray:
-        return K_NT_PER_M * np.linalg.norm(x[:, 0:3], axis=1)[:, None]
-
-    def measurement_noise_cov(self, t_s: float) -> np.ndarray:
-        return np.eye(1) * NOISE_NT**2
-
-
-class FakeMeasurement:
-    def __init__(self, kind: str) -> None:
-        self.kind = kind
-
-    def for_sample(self, q_body_from_j2000: np.ndarray) -> Any:
-        if self.kind == "vector":
-            return BoundVector(quat_to_matrix(q_body_from_j2000))
-        return BoundScalar()
-
-
-@dataclass
-class FakeBundle:
-    filter: Any
-    layout: StateLayout
-    measurement: Any
-    timescale: Timescale
-    epoch: Any
-
-
-def fake_bundle(kind: str = "vector", *, dr0_m: tuple[float, float, float] = (3000.0, -2000.0, 1000.0),
-                sigma_r_m: float = 10e3, sigma_v_m_s: float = 10.0, sigma_acc: float = 1e-5,
-                kappa: float | str = "3-L") -> FakeBundle:
-    ts = Timescale(PAPER_EOP_2000)
-    epoch = ts.from_iso(EPOCH)
-    x0 = np.concatenate([R0_M + np.array(dr0_m), V0_M_S])
-    P0 = np.diag([sigma_r_m**2] * 3 + [sigma_v_m_s**2] * 3)
-    meas = FakeMeasurement(kind)
-    ukf = UnscentedKalmanFilter(CVProcess(sigma_acc), BoundScalar(), FilterState(0.0, x0, P0), kappa=kappa)
-    return FakeBundle(ukf, StateLayout(has_bstar=False, n_bias=0), meas, ts, epoch)
-
-
-def truth_rv(t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    t = np.asarray(t_s, dtype=float)[:, None]
-    return R0_M + V0_M_S * t, np.broadcast_to(V0_M_S, (t.shape[0], 3)).copy()
-
-
-def make_samples(n: int, interval_s: float = 10.0, seed: int = 3, status: dict[int, int] | None = None
-                 ) -> list[MagSample]:
-    """Samples of the fake world at t = k·interval after the epoch (TT = UTC + const, so POSIX too)."""
-    rng = np.random.default_rng(seed)
-    t = np.arange(n) * interval_s
-    r, _ = truth_rv(t)
-    out = []
-    for k in range(n):
-        ang = 0.01 * k
-        q = np.array([math.cos(ang / 2), 0.3 * math.sin(ang / 2), 0.0, math.sqrt(0.91) * math.sin(ang / 2)])
-        q /= np.linalg.norm(q)
-        b = quat_to_matrix(q) @ (K_NT_PER_M * r[k]) + rng.normal(0.0, NOISE_NT, 3)
-        st = (status or {}).get(k, 0)
-        out.append(MagSample(k & 0xFF, EPOCH_UNIX + t[k], b, q, st))
-    return out
-
-
-def write_frames(path: Path, samples: list[MagSample], faults: str | None = None) -> FaultInjector | None:
-    if faults:
-        inj = FaultInjector(faults)
-        write_log(path, inj.inject(samples))
-        return inj
-    write_log(path, encode_stream(samples))
-    return None
-
-
-class Collect(Sink):
-    """Keeps every record (for tests)."""
-
-    def __init__(self) -> None:
-        self.frames: list[Any] = []
-        self.samples: list[Any] = []
-        self.rejects: list[RejectRecord] = []
-        self.residuals: list[Any] = []
-        self.states: list[StateRecord] = []
-        self.health: list[Any] = []
-        self.closed = 0
-
-    def on_frame(self, rec: Any) -> None:
-        self.frames.append(rec)
-
-    def on_sample(self, rec: Any) -> None:
-        self.samples.append(rec)
-
-    def on_reject(self, rec: RejectRecord) -> None:
-        self.rejects.append(rec)
-
-    def on_residual(self, rec: Any) -> None:
-        self.residuals.append(rec)
-
-    def on_state(self, rec: StateRecord) -> None:
-        self.states.append(rec)
-
-    def on_health(self, rec: Any) -> None:
-        self.health.append(rec)
-
-    def close(self) -> None:
-        self.closed += 1
 
 
 def run_log(path: Path, scenario_src: str, bundle: FakeBundle | None = None,

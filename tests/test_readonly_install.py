@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from test_serve_e2e import make_recording
+from conftest import make_recording
 
 from hil.io.mcap_sink import read_mcap
 

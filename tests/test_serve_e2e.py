@@ -13,42 +13,35 @@ from __future__ import annotations
 
 import json
 import os
-import random
 import subprocess
-import sys
 import time
-from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from collections.abc import Iterator
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
 import pytest
+from conftest import (
+    FAST,
+    N_FRAMES,
+    N_SAMPLES,
+    PY,
+    READY_TIMEOUT_S,
+    SCENARIO,
+    Bus,
+    Procs,
+    free_port,
+    make_recording,
+    play,
+    serve_cmd,
+    start_serve,
+    states_equal,
+    wait_exit,
+    wait_for,
+)
 
 from hil.cli import main
 from hil.io.mcap_sink import read_mcap
-
-PY = sys.executable
-#: 1.5 h at 12 s from the epoch: 451 samples, 2255 frames; a filter that starts 52 km off.
-SCENARIO = """
-name = "serve-e2e-600km"
-epoch = "2000-01-01T12:00:00Z"
-duration_h = 1.5
-sample_interval_s = 12.0
-[orbit]
-perigee_altitude_km = 600.0
-inclination_deg = 98.3
-[filter]
-initial_position_error_km = [30.0, 30.0, 30.0]
-acquisition = false                      # start tracking: the gate then acts on the injected faults
-"""
-N_SAMPLES = 451
-N_FRAMES = 5 * N_SAMPLES
-#: Replay speed giving ~2,000 frames/s for 12 s samples (hil demo's rate).
-FAST = 4800.0
-#: Bounded waits [s].
-READY_TIMEOUT_S = 120.0
-RUN_TIMEOUT_S = 60.0
 
 #: The subscriber process: records every state (seq, time tag, r, v) it gets over zenoh; writes
 #: ``<out>.ready`` once the estimator's liveliness token is seen; once it has ``n`` states (or at
@@ -83,143 +76,28 @@ json.dump(res, open(out, "w"))
 # ------------------------------------------------------------------------------ shared helpers
 
 
-def free_port(kind: int = 1) -> int:
-    """A free port: UDP (``kind=2``, IPv6 wildcard as python-can binds) or TCP on loopback (``kind=1``)."""
-    from hil.demo import free_tcp_port, free_udp_port
-
-    return free_udp_port() if kind == 2 else free_tcp_port()
 
 
-@dataclass
-class Bus:
-    """A private udp_multicast bus: its own group *and* port (a port is what separates runs on Linux)."""
-
-    group: str
-    port: int
-
-    @classmethod
-    def private(cls) -> Bus:
-        from hil.demo import private_group
-
-        return cls(private_group(random.Random()), free_port(2))
-
-    def ini(self, path: Path) -> Path:
-        path.write_text(f"[default]\ninterface = udp_multicast\nchannel = {self.group}\nport = {self.port}\n")
-        return path
-
-    def player_env(self) -> dict[str, str]:
-        """``firmware-sim play`` has no port flag: python-can reads ``CAN_CONFIG`` (JSON) in ``can.Bus``."""
-        return {**os.environ, "CAN_CONFIG": json.dumps({"port": self.port})}
 
 
-class Procs:
-    """Child processes of one test; every one is killed in :meth:`close` (the fixture's finally)."""
-
-    def __init__(self, tmp: Path) -> None:
-        self.tmp = tmp
-        self.procs: list[subprocess.Popen[bytes]] = []
-        self.files: list[IO[bytes]] = []
-
-    def start(self, name: str, cmd: Sequence[str],
-              env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
-        out = open(self.tmp / f"{name}.out", "wb")  # noqa: SIM115 - closed in close()
-        err = open(self.tmp / f"{name}.err", "wb")  # noqa: SIM115
-        self.files += [out, err]
-        p = subprocess.Popen(list(cmd), stdout=out, stderr=err, stdin=subprocess.DEVNULL, env=env)
-        self.procs.append(p)
-        return p
-
-    def text(self, name: str, stream: str = "err") -> str:
-        return (self.tmp / f"{name}.{stream}").read_text(errors="replace")
-
-    def close(self) -> None:
-        for p in self.procs:
-            if p.poll() is None:
-                p.kill()
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:  # pragma: no cover - a kernel problem
-                pass
-        for f in self.files:
-            f.close()
 
 
-@pytest.fixture
-def procs(tmp_path: Path) -> Iterator[Procs]:
-    pr = Procs(tmp_path)
-    try:
-        yield pr
-    finally:
-        pr.close()
 
 
-def make_recording(d: Path, scenario: str = SCENARIO) -> Path:
-    """A short recording (firmware_sim.generate) in ``d/rec``."""
-    from firmware_sim.generate import generate
-
-    d.mkdir(parents=True, exist_ok=True)
-    (d / "sc.toml").write_text(scenario)
-    generate(d / "sc.toml", d / "rec", quiet=True)
-    return d / "rec"
 
 
-def wait_for(pred: Any, timeout_s: float, what: str, poll_s: float = 0.05) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not pred():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
-        time.sleep(poll_s)
 
 
-def serve_cmd(rec: Path, bus: Bus, ini_dir: Path, mcap: Path, *extra: str, zenoh: str | None = None,
-              truth: bool = True, rrd: Path | None = None) -> list[str]:
-    cmd = [PY, "-m", "hil.cli", "serve", "--can-config", str(bus.ini(ini_dir / "can.ini")),
-           "--scenario", str(rec / "scenario.toml"), "--mcap", str(mcap),
-           "--rrd", str(rrd if rrd is not None else mcap.with_suffix(".rrd"))]
-    if truth:
-        cmd += ["--truth", str(rec / "truth.csv")]
-    cmd += ["--zenoh-listen", zenoh] if zenoh is not None else ["--no-zenoh"]
-    return cmd + list(extra)
 
 
-def start_serve(procs: Procs, name: str, cmd: Sequence[str]) -> subprocess.Popen[bytes]:
-    """Start ``hil serve`` and wait for its ready line (warm filter, bus open, zenoh token declared)."""
-    p = procs.start(name, cmd)
-
-    def ready() -> bool:
-        if p.poll() is not None:
-            raise AssertionError(f"hil serve exited {p.returncode}:\n{procs.text(name)}")
-        return "hil serve: ready" in procs.text(name)
-    wait_for(ready, READY_TIMEOUT_S, "hil serve to be ready")
-    return p
 
 
-def play_cmd(frames: Path, bus: Bus, speed: float, *extra: str) -> list[str]:
-    return [PY, "-m", "firmware_sim.cli", "play", str(frames), "--interface", "udp_multicast",
-            "--channel", bus.group, "--speed", repr(speed), "--quiet", *extra]
 
 
-def play(frames: Path, bus: Bus, speed: float, *extra: str) -> None:
-    cp = subprocess.run(play_cmd(frames, bus, speed, *extra), env=bus.player_env(), capture_output=True,
-                        text=True, timeout=RUN_TIMEOUT_S, check=False)
-    assert cp.returncode == 0, cp.stderr
 
 
-def wait_exit(p: subprocess.Popen[bytes], timeout_s: float = RUN_TIMEOUT_S) -> int:
-    try:
-        return p.wait(timeout=timeout_s)
-    except subprocess.TimeoutExpired:
-        p.kill()
-        raise AssertionError(f"process {p.args!r} did not exit within {timeout_s:g} s") from None
 
 
-def states_equal(a: list[dict[str, Any]], b: list[dict[str, Any]]) -> None:
-    """Every state of two runs identical: time tag, r, v and the full covariance, bit for bit."""
-    assert len(a) == len(b)
-    for x, y in zip(a, b, strict=True):
-        assert x["time_utc"] == y["time_utc"]
-        assert x["r_j2000_m"] == y["r_j2000_m"] and x["v_j2000_m_s"] == y["v_j2000_m_s"]
-        assert x["covariance"] == y["covariance"] and x["bstar_m2_kg"] == y["bstar_m2_kg"]
 
 
 # ------------------------------------------------------------------------------ the run

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from test_serve_e2e import (
+from conftest import (
     FAST,
     PY,
     RUN_TIMEOUT_S,

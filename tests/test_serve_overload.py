@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from test_serve_e2e import PY, Bus, Procs, free_port, make_recording, play, start_serve, wait_exit, wait_for
+from conftest import PY, Bus, Procs, free_port, make_recording, play, start_serve, wait_exit, wait_for
 
 from hil.io.mcap_sink import read_mcap
 from hil.io.zenoh_io import ZenohWatcher, zenoh_config

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from test_serve_e2e import (
+from conftest import (
     FAST,
     N_FRAMES,
     N_SAMPLES,
