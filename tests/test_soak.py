@@ -39,6 +39,9 @@ from hil.io.truth import TruthSink, TruthTable
 from hil.pipeline import Pipeline, Sink, StateRecord
 from hil.scenario import load_scenario
 
+#: About a minute for the replay the module's tests share (more with HIL_SOAK_FULL).
+pytestmark = pytest.mark.slow
+
 ROOT = Path(__file__).resolve().parents[1]
 REC = ROOT / "recordings" / "magsat-1980-02-02"
 FULL = os.environ.get("HIL_SOAK_FULL", "") not in ("", "0")
