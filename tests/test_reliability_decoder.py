@@ -1,7 +1,7 @@
 """Reliability of the inputs (docs/guide/can.md, docs/guide/scenarios.md): property tests of the CAN sample
 decoder and the scenario reader.
 
-The decoder (:class:`firmware_sim.codec.SampleAssembler`) must never raise, whatever bytes, IDs,
+The decoder (:class:`hil.can.codec.SampleAssembler`) must never raise, whatever bytes, IDs,
 DLCs and times arrive, and must account for every frame.  The invariant it guarantees (read from its
 rules): each frame pushed ends in exactly one of
 
@@ -36,7 +36,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from firmware_sim.codec import (
+from hil.can.codec import (
     FRAME_IDS,
     FRAMES_PER_SAMPLE,
     MagSample,
