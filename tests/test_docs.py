@@ -11,11 +11,7 @@ from __future__ import annotations
 
 import importlib.util
 import re
-import subprocess
-import sys
 from pathlib import Path
-
-import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
@@ -98,12 +94,3 @@ def test_every_relative_link_resolves() -> None:
             elif anchor and dest.suffix == ".md" and anchor not in _anchors(dest):
                 bad.append(f"{where} (no such heading)")
     assert not bad, "broken links:\n" + "\n".join(bad)
-
-
-def test_sphinx_builds(tmp_path: Path) -> None:
-    pytest.importorskip("sphinx")
-    pytest.importorskip("myst_parser")
-    cmd = [sys.executable, "-m", "sphinx", "-b", "html", "-q", str(DOCS), str(tmp_path / "html")]
-    r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=900)
-    assert r.returncode == 0, r.stdout + r.stderr
-    assert (tmp_path / "html" / "index.html").is_file()

@@ -132,7 +132,7 @@ SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
          "b_body_nT": _vec(3, _NNUM), "q_body_from_j2000": _vec(4, _NNUM),
          "status": {"type": "integer", "minimum": 0, "maximum": 65535}, "status_flags": _vec(None, _STR)})),
     "/mag/reject": ("magnav_hil.Reject", _obj(
-        "Reject", "A frame or sample that did not reach the filter, and why (SPEC §8).",
+        "Reject", "A frame or sample that did not reach the filter, and why (docs/guide/can.md).",
         {"timestamp": _TIME, "reason": _STR, "detail": _STR,
          "source": {"type": "string", "enum": ["decoder", "pipeline", "filter"]}, "t_rx": _NUM,
          "id": _NINT, "counter": _NINT, "time_utc": {"type": ["string", "null"]}})),
