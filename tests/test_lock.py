@@ -217,3 +217,33 @@ def test_a_300_km_jump_is_detected_reacquired_and_the_mode_is_on_the_bus(recordi
     assert len(ev) == 1 and ev[0].mode == "reacquiring"
     final = track.health[-1]
     assert sum(final.mode_counts.values()) == len(modes) and final.mode_counts["lost"] == 1
+
+
+@pytest.mark.slow
+def test_a_tiny_p0_with_a_large_error_stays_acquiring_until_the_arc_restarts(recording: Path) -> None:
+    """σ_pos 1 km against a 520 km error (strange but legal): the batch fits are rejected, a staged
+    number of times, the arc restarts from the re-acquisition prior, and no state far off is published
+    as ``tracking``."""
+    from hil.estimation.acquisition import ARC_GROWTH, ARC_STAGE
+    from hil.scenario import parse_scenario
+
+    base = load_scenario(recording / "scenario.toml").to_dict()
+    base["filter"].update({"sigma_position_km": 1.0, "sigma_velocity_m_s": 1.0})
+    sc = parse_scenario(base, source="tiny-p0")
+    track = Track()
+    bundle = build_filter(sc)
+    truth = TruthSink(TruthTable.from_csv(recording / "truth.csv"), [track])
+    pipe = Pipeline(bundle, sc, [track, truth], rx_is_mission_time=True)
+    for ev in iter_frames(recording / "frames.log"):
+        pipe.on_frame(*ev)
+    pipe.close()
+    kinds = [e.kind for e in pipe.modes.events]
+    assert "arc_restart" in kinds and "handover" in kinds
+    first_restart = kinds.index("arc_restart")
+    # the fit is retried as the arc grows by a stage, not at every sample
+    assert kinds[:first_restart].count("batch_rejected") <= round((ARC_GROWTH - 1.0) / ARC_STAGE)
+    rss = np.array(track.rss_km)
+    modes = np.array(track.mode)
+    assert not np.any((modes == "tracking") & (rss > 20.0)), "tracking while far off"
+    # handed over from the restarted arc at about 10 h: below the sweep's 5 km by the end of the arc
+    assert modes[-1] == "tracking" and np.all(rss[-10:] < 5.0), rss[-10:]
