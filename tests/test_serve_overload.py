@@ -18,11 +18,9 @@ from __future__ import annotations
 import signal
 import threading
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import pytest
 from conftest import PY, Bus, Procs, free_port, make_recording, play, start_serve, wait_exit, wait_for
 
 from hil.io.mcap_sink import read_mcap
@@ -51,15 +49,6 @@ CALM_SPEED = 1_200.0
 #: Bounded waits [s].
 DRAIN_TIMEOUT_S = 120.0
 QUIET_S = 1.5
-
-
-@pytest.fixture
-def procs(tmp_path: Path) -> Iterator[Procs]:
-    pr = Procs(tmp_path)
-    try:
-        yield pr
-    finally:
-        pr.close()
 
 
 class Seen:

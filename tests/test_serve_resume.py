@@ -47,15 +47,6 @@ SLOW = 1000.0
 SNAP_EVERY = 50
 
 
-@pytest.fixture
-def procs(tmp_path: Path) -> Iterator[Procs]:
-    pr = Procs(tmp_path)
-    try:
-        yield pr
-    finally:
-        pr.close()
-
-
 @pytest.fixture(scope="module")
 def rec(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return make_recording(tmp_path_factory.mktemp("resume"))
