@@ -776,8 +776,8 @@ def format_table(r: dict[str, Any]) -> str:
 
 def register(subparsers: Any) -> None:
     """Add ``bench`` to the ``hil`` command line."""
-    p = subparsers.add_parser("bench", help="benchmarks against peers (docs/reference/benchmarks.md)", description=__doc__,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = subparsers.add_parser("bench", help="benchmarks against peers (docs/reference/benchmarks.md)",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     p.add_argument("--quick", action="store_true", help="short version (< 60 s; numbers extrapolated)")
     p.add_argument("--recording", type=Path, default=None,
