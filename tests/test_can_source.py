@@ -285,8 +285,8 @@ def test_a_consumer_slower_than_the_bus_loses_nothing(tmp_path: Path) -> None:
     The player sends 3,000 frames at up to 2,000 frames/s; the consumer holds the loop 2 ms per frame
     (a filter taking 500 frames/s), so when the replay ends most frames are still to be taken.  The
     socket's buffer is cut to 64 KiB (a few hundred datagrams).  A source that read one frame per pass
-    of the loop, and only when its queue was empty (python-can's ``Notifier(loop=...)``, used until
-    session 6), lost most of them here.
+    of the loop, and only when its queue was empty (python-can's ``Notifier(loop=...)``, as an earlier
+    version did), lost most of them here.
     """
     from hil.serve import enlarge_rx_buffer
 

@@ -1,4 +1,4 @@
-"""IGRF coefficient files, time rule, synthesis and analytic gradient (issue 2).
+"""IGRF coefficient files, time rule, synthesis and analytic gradient.
 
 References: ppigrf (independent pure-Python synthesis, reads the same SHC files), published IGRF-13
 secular variation, central finite differences, and properties of a potential field (∇·B = 0,

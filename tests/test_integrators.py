@@ -124,7 +124,7 @@ def test_dop853_failure_raises_estimation_error() -> None:
 
 
 def test_20x20_jgm3_six_hours_agrees_with_brahe(tmp_path: Path) -> None:
-    """Done criterion of issue 2: ≤ 20 m after 6 h.  Both sides integrate to ~1e-12 relative, so the
+    """Acceptance criterion: ≤ 20 m after 6 h.  Both sides integrate to ~1e-12 relative, so the
     physics bound is far tighter (mm); we also assert 1 cm to catch a subtly wrong harmonic term (a
     4×4 field instead of 20×20 gives kilometres)."""
     jgm3 = load_gravity_field("JGM3")

@@ -44,7 +44,7 @@ N_FRAMES = 5 * N_SAMPLES
 SPEED = 240.0
 #: Emulated CPU: imports and the numba cache (or a compile, when the guest's CPU model differs from
 #: the host's that filled the cache) take long here: `hil serve` reported a warm-up of 398 s on an
-#: AMD EPYC host (session 5), so 600 s left too little margin.
+#: AMD EPYC host, so 600 s left too little margin.
 READY_TIMEOUT_S = 900.0
 RUN_TIMEOUT_S = 300.0
 SUBSCRIBER = r"""
