@@ -749,13 +749,18 @@ class Pipeline:
                            P_rr, P[v, v], sig, acq, int(f.n_updates), int(f.n_rejected), mode)
 
     def _maybe_switch_consider_on(self, t_s: float) -> None:
-        """Give the consider parameters their a-priori covariance (σ_c² I, uncorrelated with the rest) once
+        """Give the consider parameters their a-priori covariance (diag σ_c², the field error model's or
+        ``consider_field_sigma_nT``, uncorrelated with the rest) once
         acquisition is over and ``consider_field_start_h`` has elapsed (docs/guide/scenarios.md: after the
         first orbits
         converge).  Their mean is 0 and stays 0 (zero gain), so this only widens P."""
         from hil.estimation.ukf import FilterState
 
         fs = self.scenario.filter
+        if self.modes.consider_in_handover:  # the batch handed them over with their correlations
+            self._consider_pending = False
+            self.counters["consider_switched_on"] += 1
+            return
         if self.acquiring or (t_s - self._t_start_s) / 3600.0 < fs.consider_field_start_h:
             return
         f = self.filter
@@ -764,7 +769,10 @@ class Pipeline:
         P[c, :] = 0.0
         P[:, c] = 0.0
         k = np.arange(c.start, c.stop)
-        P[k, k] = fs.consider_field_sigma_nT ** 2
+        fe = self.bundle.field_error
+        sig = (np.asarray(fe.consider_sigma_nT) if fe is not None
+               else np.full(k.size, fs.consider_field_sigma_nT or 3.0))
+        P[k, k] = sig ** 2
         st = f.state
         f.set_state(FilterState(st.t_s, st.x, P, st.n_updates, st.n_rejected, st.n_consecutive_rejected))
         self._consider_pending = False

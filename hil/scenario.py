@@ -596,10 +596,24 @@ class FilterSpec:
     ``case_a_bstar_error``           0.2            Case A: fixed B* = bstar0 · (1 + this), (−1, 10]
                                                     (the paper's "20 % wrong"; bstar0 is then the
                                                     nominal value)
-    ``consider_field_degree``        0              Schmidt consider parameters on the filter field's
+    ``field_model_error``            "derived"      the field model's own error (hil.geomag.model_error:
+                                                    σ per degree from the spread of the IGRF
+                                                    generations, growing with time since the
+                                                    model's epoch): derived = consider parameters on
+                                                    degrees 1–2 with those σ plus the |B| error of
+                                                    degrees 3–13 in the measurement noise; off = none
+                                                    (tuning = "paper": off)
+    ``consider_field_degree``        derived        Schmidt consider parameters on the filter field's
                                                     Gauss coefficients of degree 1 (3) or 1–2 (8);
-                                                    0 = off, [0, 2]
-    ``consider_field_sigma_nT``      3.0            their a-priori 1σ, nT, (0, 1e4]
+                                                    0 = off, [0, 2]; derived: 2 with the field
+                                                    error model, else 0
+    ``consider_field_sigma_nT``      derived        their a-priori 1σ, nT, (0, 1e4]; derived: the
+                                                    error model's σ per degree (3.0 without it)
+    ``field_error_residual_nT``      derived        1σ of |B| added in quadrature to the measurement
+                                                    noise for the degrees the consider parameters
+                                                    leave out, nT, [0, 1e4]; derived: the error
+                                                    model's degrees above consider_field_degree
+                                                    at the orbit (0 without it)
     ``consider_field_start_h``       0.0            switch them on this long after the start, h, and
                                                     not before acquisition ends; until then their σ
                                                     is 1e-6 nT (no effect), [0, 1e4]
@@ -661,8 +675,10 @@ class FilterSpec:
     gravity_degree: int | None = None
     gravity_order: int | None = None
     case_a_bstar_error: float = 0.2
-    consider_field_degree: int = 0
-    consider_field_sigma_nT: float = 3.0
+    field_model_error: str | None = None
+    consider_field_degree: int | None = None
+    consider_field_sigma_nT: float | None = None
+    field_error_residual_nT: float | None = None
     consider_field_start_h: float = 0.0
     estimate_external_field: bool = False
     external_field_sigma_nT: float = 20.0
@@ -679,8 +695,10 @@ class FilterSpec:
         c.choice("dynamics", DYNAMICS_CASES)
         c.choice("field_model", FIELD_MODELS)
         bias = c.choice("estimate_bias", tuple(_N_BIAS))
-        c.integer("consider_field_degree", lo=0, hi=2)
-        c.number("consider_field_sigma_nT", lo=0.0, hi=1e4, lo_open=True)
+        c.opt_choice("field_model_error", ("derived", "off"))
+        c.opt_integer("consider_field_degree", lo=0, hi=2)
+        c.opt_number("consider_field_sigma_nT", lo=0.0, hi=1e4, lo_open=True)
+        c.opt_number("field_error_residual_nT", lo=0.0, hi=1e4)
         c.number("consider_field_start_h", lo=0.0, hi=1e4)
         c.boolean("estimate_external_field")
         c.number("external_field_sigma_nT", lo=0.0, hi=1e4, lo_open=True)
@@ -794,9 +812,24 @@ class FilterSpec:
         return bool(self.lock_monitor) if self.lock_monitor is not None else self.tuning == "derived"
 
     @property
+    def field_model_error_on(self) -> bool:
+        """Whether the field model's error model is flown: ``field_model_error``, or when unset the
+        preset's (on for ``tuning = "derived"``, off for ``"paper"``)."""
+        if self.field_model_error is not None:
+            return self.field_model_error == "derived"
+        return self.tuning == "derived"
+
+    @property
+    def resolved_consider_degree(self) -> int:
+        """``consider_field_degree``, or when unset 2 with the field error model and 0 without."""
+        if self.consider_field_degree is not None:
+            return int(self.consider_field_degree)
+        return 2 if self.field_model_error_on else 0
+
+    @property
     def n_consider(self) -> int:
         """Number of consider parameters: 0, 3 (degree 1) or 8 (degrees 1–2)."""
-        return {0: 0, 1: 3, 2: 8}[int(self.consider_field_degree)]
+        return {0: 0, 1: 3, 2: 8}[self.resolved_consider_degree]
 
     @property
     def n_external(self) -> int:

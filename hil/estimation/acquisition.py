@@ -63,6 +63,8 @@ class ModeController:
         self.filter = f
         self.layout = bundle.layout
         self.method = fs.acquisition_method if fs.acquisition_on else "none"
+        #: the last batch handover carried the consider parameters' covariance (they are on)
+        self.consider_in_handover = False
         self.period_s = float(period_s)
         dt = max(float(sample_interval_s), 1e-3)
         self.monitor: LockMonitor | None = None
@@ -123,7 +125,7 @@ class ModeController:
                                       impossible=True)
         self._good = (float(t_s), f.x, f.P)  # read-only arrays, never modified in place: no copy
         if self.monitor is not None and res.reason != REASON_STEP:
-            self.monitor.add(res.nis_nominal, int(res.dof))
+            self.monitor.add(self._monitor_nis(res), int(res.dof))
         if self.mode == "tracking":
             if self.monitor is not None and self.monitor.lost:
                 return "lost", self._lose(t_s, "lost", f"window mean NIS/dof {self.monitor.mean:.2f} > "
@@ -155,8 +157,36 @@ class ModeController:
         return mode, event
 
     def _r_nT2(self) -> float:
-        s = float(self.fs.measurement_noise_nT)
-        return s * s
+        """The batch's noise variance, nT²: the measurement model's (sensor noise and the field error
+        the consider parameters leave out) plus the part the consider parameters carry, which the batch
+        does not model (:class:`hil.estimation.setup.FieldError`)."""
+        s = float(self.bundle.measurement.sigma_nT)
+        fe = self.bundle.field_error
+        if fe is None:
+            return s * s
+        return s * s - fe.inflation_nT2 + fe.consider_magnitude_nT**2
+
+    def _batch_covariance_scale(self) -> float:
+        """The white-noise part of the batch covariance is scaled from the one-sample variance of its
+        fit to the filter's equivalent white noise (:class:`hil.estimation.setup.FieldError`)."""
+        fe = self.bundle.field_error
+        r = self._r_nT2()
+        return 1.0 if fe is None or r <= 0.0 else (r + fe.inflation_nT2) / r
+
+    def _monitor_nis(self, res: Any) -> float:
+        """The NIS the lock monitor tests: with the one-sample variance of the field error, not its
+        equivalent white noise (a consistency test of single innovations)."""
+        fe = self.bundle.field_error
+        nis = float(res.nis_nominal)
+        if fe is None or fe.inflation_nT2 <= 0.0 or not math.isfinite(nis):
+            return nis
+        nu = np.asarray(res.innovation, dtype=np.float64).reshape(-1)
+        S = np.asarray(res.S_nominal, dtype=np.float64).reshape(nu.size, nu.size)
+        S = S - fe.inflation_nT2 * np.eye(nu.size)
+        try:
+            return float(nu @ np.linalg.solve(S, nu))
+        except np.linalg.LinAlgError:
+            return nis
 
     # ---------------------------------------------------------------- batch
     def _samples(self) -> list[BatchSample]:
@@ -167,15 +197,27 @@ class ModeController:
             out.append(BatchSample(t, np.asarray(y, dtype=np.float64), model, r2))
         return out
 
+    def _consider_sigma(self) -> Any:
+        """The consider parameters' σ for the batch (their effect then travels in the handed-over
+        covariance), or None: no consider parameters, or ``consider_field_start_h`` defers them."""
+        fe = self.bundle.field_error
+        if not self.layout.n_consider or fe is None or self.fs.consider_field_start_h > 0.0:
+            return None
+        return np.asarray(fe.consider_sigma_nT, dtype=np.float64)
+
     def _try_batch(self, t_now: float) -> ModeEvent:
         st = self.arc_start
         samples = self._samples()
         sigma0 = math.sqrt(float(np.asarray(st.P)[0, 0]))
-        sol = batch_fit(self.bundle.process, self.layout, samples, st.t_s, np.asarray(st.x), np.asarray(st.P))
+        cons = self._consider_sigma()
+        scale = self._batch_covariance_scale()
+        sol = batch_fit(self.bundle.process, self.layout, samples, st.t_s, np.asarray(st.x), np.asarray(st.P),
+                        consider_sigma_nT=cons, covariance_scale=scale)
         if sol.chi2_dof > self.fs.acquisition_chi2_max and sigma0 >= MULTI_START_MIN_SIGMA_M:
             # the prior's basin did not explain the data: start also from ± σ/2 along and across the track
             sol = batch_fit(self.bundle.process, self.layout, samples, st.t_s, np.asarray(st.x),
-                            np.asarray(st.P), start_sigma_m=0.5 * sigma0)
+                            np.asarray(st.P), start_sigma_m=0.5 * sigma0, consider_sigma_nT=cons,
+                            covariance_scale=scale)
         self.last_batch = sol
         if sol.chi2_dof <= self.fs.acquisition_chi2_max:
             self._handover(sol, [s.t_s for s in samples])
@@ -217,6 +259,7 @@ class ModeController:
             self.monitor.reset()
         self.buffer = []
         self.n_below = 0
+        self.consider_in_handover = self._consider_sigma() is not None
 
     # ---------------------------------------------------------------- loss
     def _inflated(self, st: FilterState) -> FilterState:
@@ -256,6 +299,7 @@ class ModeController:
         return {"mode": self.mode, "handed_over": self.handed_over, "n_below": self.n_below,
                 "t_start_s": self.t_start_s, "arc_start": self.arc_start.to_dict(), "buffer": self.buffer,
                 "next_try_s": self.next_try_s if math.isfinite(self.next_try_s) else None,
+                "consider_in_handover": self.consider_in_handover,
                 "events": [e.to_dict() for e in self.events],
                 "monitor": None if self.monitor is None else self.monitor.to_dict()}
 
@@ -265,6 +309,7 @@ class ModeController:
         self.n_below = int(d["n_below"])
         self.t_start_s = float(d["t_start_s"])
         self.arc_start = FilterState.from_dict(d["arc_start"])
+        self.consider_in_handover = bool(d.get("consider_in_handover", False))
         nxt = d.get("next_try_s")
         self.next_try_s = -math.inf if nxt is None else float(nxt)
         self.buffer = [(float(t), [float(v) for v in y], None if q is None else [float(v) for v in q],

@@ -45,6 +45,8 @@ FloatArray = NDArray[np.float64]
 ARC_FRACTIONS: tuple[float, ...] = (0.15, 0.35, 0.65, 1.0)
 #: Forward-difference steps: position m, velocity m/s, bias nT.
 _STEP_R_M, _STEP_V_M_S, _STEP_BIAS_NT = 20.0, 0.02, 0.5
+#: Difference step of the consider parameters (Gauss-coefficient corrections), nT.
+_STEP_CONSIDER_NT = 1.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -105,15 +107,44 @@ def _residuals(process: Any, t0_s: float, X0: FloatArray, samples: Sequence[Batc
     return res
 
 
+def _consider_covariance(process: Any, layout: Any, samples: Sequence[BatchSample], t0_s: float, x0: Any,
+                         pidx: NDArray[np.int64], steps: FloatArray, Pp_inv: FloatArray, sigma_c: FloatArray,
+                         P0: FloatArray, covariance_scale: float = 1.0) -> None:
+    """Fill ``P0``'s fitted and consider blocks with the consider covariance at ``x0`` (:func:`batch_fit`)."""
+    c = layout.consider
+    cidx = np.arange(c.start, c.stop)
+    p, nc = pidx.size, cidx.size
+    X = np.repeat(x0[None, :], 1 + p + nc, axis=0)
+    X[1 + np.arange(p), pidx] += steps
+    X[1 + p + np.arange(nc), cidx] += _STEP_CONSIDER_NT
+    res = _residuals(process, t0_s, X, samples)
+    J = (res[1 : 1 + p] - res[0][None, :]) / steps[:, None]
+    Jc = (res[1 + p :] - res[0][None, :]) / _STEP_CONSIDER_NT
+    A_inv = np.linalg.inv(J @ J.T + Pp_inv)
+    S = -A_inv @ (J @ Jc.T)
+    Pcc = np.diag(sigma_c**2)
+    P0[np.ix_(pidx, pidx)] = A_inv * covariance_scale + S @ Pcc @ S.T
+    P0[np.ix_(pidx, cidx)] = S @ Pcc
+    P0[np.ix_(cidx, pidx)] = (S @ Pcc).T
+    P0[np.ix_(cidx, cidx)] = Pcc
+
+
 def batch_fit(process: Any, layout: Any, samples: Sequence[BatchSample], t0_s: float, x_prior: FloatArray,
               P_prior: FloatArray, *, start_sigma_m: float = 0.0, max_iter: int = 12,
-              max_samples: int = 120) -> BatchSolution:
+              max_samples: int = 120, consider_sigma_nT: FloatArray | None = None,
+              covariance_scale: float = 1.0) -> BatchSolution:
     """Fit ``x(t0_s)`` to ``samples`` (sorted by time, all ≥ ``t0_s``); see the module docstring.
 
     ``x_prior`` (n,), ``P_prior`` (n, n): the a-priori state at ``t0_s`` and its covariance (its
     position/velocity/bias block regularises the fit; every other state is held at ``x_prior``).
     ``start_sigma_m``: displacement of the extra starting points along and across the track (0: one
     start).  ``max_samples``: the arc is thinned evenly to at most this many samples.
+    ``consider_sigma_nT`` (n_consider,): a-priori σ of the layout's consider parameters (held at
+    ``x_prior``); the solution's covariance then carries their effect, the consider covariance
+    ``P_pp = A⁻¹ + S P_cc Sᵀ``, ``P_pc = S P_cc`` with ``S = −A⁻¹ J J_cᵀ`` the sensitivity of the fit to
+    them (J, J_c: the whitened residuals' derivatives by the fitted and the consider parameters).
+    ``covariance_scale``: factor on the data part A⁻¹ of the covariance (the samples' noise taken as
+    larger for the covariance than for the fit and its χ²: correlated errors).
     """
     if not samples:
         raise ValueError("batch_fit needs at least one sample")
@@ -202,6 +233,11 @@ def batch_fit(process: Any, layout: Any, samples: Sequence[BatchSample], t0_s: f
     P0 = np.array(P_prior, dtype=np.float64)
     P0[pidx, :] = 0.0
     P0[:, pidx] = 0.0
-    P0[np.ix_(pidx, pidx)] = np.linalg.inv(A_best[best])
+    A_inv = np.linalg.inv(A_best[best])
+    P0[np.ix_(pidx, pidx)] = A_inv * covariance_scale
+    nc = int(getattr(layout, "n_consider", 0))
+    if consider_sigma_nT is not None and nc:
+        _consider_covariance(process, layout, samples, t0_s, x0, pidx, steps, Pp_inv,
+                             np.asarray(consider_sigma_nT, dtype=np.float64), P0, covariance_scale)
     return BatchSolution(float(t0_s), x0, P0, float(chi2_dof), float(rms), len(samples), iterations, best,
                          tuple(float(c) for c in cost))

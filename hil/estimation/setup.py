@@ -76,8 +76,8 @@ from hil.physics.orbits import kepler_to_cartesian
 from hil.physics.time import IERSEOP, PAPER_EOP_2000, ConstantEOP, Time, Timescale
 from hil.scenario import FilterSpec, Scenario
 
-__all__ = ["CONSIDER_OFF_SIGMA_NT", "FilterBundle", "bstar_clamp", "build_filter",
-           "consider_initial_sigma_nT", "filter_timescale"]
+__all__ = ["CONSIDER_FALLBACK_SIGMA_NT", "CONSIDER_OFF_SIGMA_NT", "FieldError", "FilterBundle", "bstar_clamp",
+           "build_filter", "consider_initial_sigma_nT", "field_error", "filter_timescale"]
 
 FloatArray = NDArray[np.float64]
 
@@ -87,11 +87,79 @@ FloatArray = NDArray[np.float64]
 CONSIDER_OFF_SIGMA_NT = 1e-6
 
 
-def consider_initial_sigma_nT(f: FilterSpec) -> float:
-    """P₀ σ of the consider parameters: ``consider_field_sigma_nT`` if they are on from the start
+#: a-priori σ of the consider parameters when neither the scenario nor the field error model gives one, nT.
+CONSIDER_FALLBACK_SIGMA_NT = 3.0
+
+
+@dataclass(frozen=True)
+class FieldError:
+    """What the filter assumes about its own field model's error (:mod:`hil.geomag.model_error`).
+
+    ``consider_sigma_nT`` (n_consider,): a-priori σ of each consider parameter, nT; ``residual_nT``: 1σ
+    added in quadrature to the sensor noise for the degrees left out of the consider parameters, as the
+    equivalent white noise of their along-track correlated error
+    (:func:`~hil.geomag.model_error.equivalent_white_sigma_nT`), nT; ``residual_sample_nT``: the same
+    error's 1σ in one sample (what a consistency test of single innovations must expect), nT;
+    ``consider_magnitude_nT``: 1σ of |B| from the consider parameters' degrees (what a filter without
+    them, such as the acquisition batch, must add to its noise), nT; ``sigma_by_degree_nT``: the model's
+    σ per coefficient of degree n (index n; zeros without the model)."""
+
+    consider_sigma_nT: FloatArray
+    residual_nT: float
+    residual_sample_nT: float
+    consider_magnitude_nT: float
+    sigma_by_degree_nT: FloatArray
+
+
+    @property
+    def inflation_nT2(self) -> float:
+        """What the equivalent white noise adds to the one-sample variance, nT² (≥ 0)."""
+        return max(self.residual_nT**2 - self.residual_sample_nT**2, 0.0)
+
+
+def field_error(f: FilterSpec, decimal_year: float, radius_m: float, inclination_deg: float,
+                period_s: float = 5400.0, sample_interval_s: float = 30.0) -> FieldError:
+    """The field error the filter flies with (``field_model_error``, ``consider_field_*``,
+    ``field_error_residual_nT``; explicit keys win): σ per consider parameter and the |B| residual of
+    the other degrees at a circular orbit of ``radius_m``, ``inclination_deg`` and ``period_s``, sampled
+    every ``sample_interval_s``.  An explicit ``field_error_residual_nT`` is taken as the white noise
+    to add (no correlation factor)."""
+    from hil.geomag.model_error import (
+        NMAX,
+        coefficient_sigma_nT,
+        equivalent_white_sigma_nT,
+        magnitude_sigma_nT,
+    )
+
+    deg = f.resolved_consider_degree
+    on = f.field_model_error_on
+    s = coefficient_sigma_nT(f.field_model, decimal_year) if on else np.zeros(NMAX + 1)
+    per_degree = np.array(s)
+    if f.consider_field_sigma_nT is not None:
+        per_degree[1 : deg + 1] = f.consider_field_sigma_nT
+    elif not on:
+        per_degree[1 : deg + 1] = CONSIDER_FALLBACK_SIGMA_NT
+    consider = np.concatenate([np.full(2 * n + 1, per_degree[n]) for n in range(1, deg + 1)]) if deg \
+        else np.zeros(0)
+    rest = range(deg + 1, NMAX + 1)
+    if f.field_error_residual_nT is not None:
+        resid = sample = float(f.field_error_residual_nT)
+    elif on:
+        sample = magnitude_sigma_nT(s, radius_m, inclination_deg, rest)
+        resid = equivalent_white_sigma_nT(s, radius_m, inclination_deg, rest, period_s, sample_interval_s)
+    else:
+        resid = sample = 0.0
+    low = magnitude_sigma_nT(per_degree, radius_m, inclination_deg, range(1, deg + 1)) if deg else 0.0
+    return FieldError(consider, resid, sample, low, s)
+
+
+def consider_initial_sigma_nT(f: FilterSpec, fe: FieldError) -> FloatArray:
+    """P₀ σ of the consider parameters (n_consider,): the field error's if they are on from the start
     (:attr:`~hil.scenario.FilterSpec.consider_on_at_start`), else :data:`CONSIDER_OFF_SIGMA_NT` (the
     pipeline switches them on, :mod:`hil.pipeline`)."""
-    return f.consider_field_sigma_nT if f.consider_on_at_start else CONSIDER_OFF_SIGMA_NT
+    if f.consider_on_at_start:
+        return np.asarray(fe.consider_sigma_nT, dtype=np.float64)
+    return np.full(f.n_consider, CONSIDER_OFF_SIGMA_NT)
 
 
 def filter_timescale(eop: str, epoch_utc: str) -> Timescale:
@@ -148,6 +216,7 @@ class FilterBundle:
     acquisition: bool = False
     acquisition_kappa: float = 0.0
     acquisition_underweight: float = 1.0
+    field_error: FieldError | None = None
 
     @property
     def t0_s(self) -> float:
@@ -188,7 +257,7 @@ def build_filter(scenario: Scenario, *, field_nmax: int | None = None,
                        order=f.resolved_gravity_order)
     if force.fixed_bstar_m2_kg is not None:
         force = replace(force, fixed_bstar_m2_kg=f.case_a_bstar_m2_kg)
-    layout = StateLayout.for_filter(f.dynamics, f.estimate_bias, f.consider_field_degree,
+    layout = StateLayout.for_filter(f.dynamics, f.estimate_bias, f.resolved_consider_degree,
                                     f.estimate_external_field)
     process = OrbitProcessModel(force, cache, layout, step_s=f.integrator_step_s,
                                 sigma_acc_m_s2=f.process_noise_acc_m_s2,
@@ -204,9 +273,14 @@ def build_filter(scenario: Scenario, *, field_nmax: int | None = None,
     axis = None
     if layout.n_external:  # the filter's own model's dipole axis at the epoch (hil.geomag.external)
         axis = dipole_axis_itrf(*igrf.coefficients(float(np.asarray(epoch.decimal_year_utc))))
-    measurement = meas_cls(igrf, cache, layout, f.measurement_noise_nT, epoch=epoch, external_axis_itrf=axis,
-                           external_induction=f.external_field_induction)
     o = scenario.orbit
+    year = float(np.asarray(epoch.decimal_year_utc))
+    period = 2.0 * math.pi * math.sqrt(o.semi_major_axis_m**3 / force.gravity.gm_m3_s2)
+    fe = field_error(f, year, o.semi_major_axis_m, float(o.inclination_deg), period,
+                     float(scenario.sample_interval_s))
+    sigma_meas = math.hypot(f.measurement_noise_nT, fe.residual_nT)
+    measurement = meas_cls(igrf, cache, layout, sigma_meas, epoch=epoch, external_axis_itrf=axis,
+                           external_induction=f.external_field_induction)
     r0, v0 = kepler_to_cartesian(o.semi_major_axis_m, o.eccentricity_value, math.radians(o.inclination_deg),
                                  math.radians(o.raan_deg), math.radians(o.arg_perigee_deg),
                                  math.radians(o.true_anomaly_deg), force.gravity.gm_m3_s2)
@@ -219,7 +293,7 @@ def build_filter(scenario: Scenario, *, field_nmax: int | None = None,
                           np.full(int(layout.has_bstar), f.sigma_bstar**2),
                           np.full(layout.n_bias, f.sigma_bias_nT**2),
                           np.full(layout.n_external, f.external_field_sigma_nT**2),
-                          np.full(layout.n_consider, consider_initial_sigma_nT(f) ** 2)])
+                          consider_initial_sigma_nT(f, fe) ** 2])
     P0 = np.diag(var)
     gate = (GateConfig(enabled=False, warmup_updates=f.gate_warmup_updates) if math.isinf(f.gate_nis)
             else GateConfig(threshold=f.gate_nis, warmup_updates=f.gate_warmup_updates))
@@ -243,4 +317,4 @@ def build_filter(scenario: Scenario, *, field_nmax: int | None = None,
             window=f.step_window, threshold_sigma=f.step_threshold_sigma, release_sigma=f.step_release_sigma,
             max_hold=f.step_max_hold))
     return FilterBundle(scenario, ts, epoch, env, cache, force, igrf, layout, process, measurement, x0, P0,
-                        filt, f.acquisition_on, f.acquisition_kappa, f.acquisition_underweight)
+                        filt, f.acquisition_on, f.acquisition_kappa, f.acquisition_underweight, fe)
