@@ -94,7 +94,9 @@ def _common(sc: Scenario, *, dt_s: float = 30.0, noise: float = 20.0, L: int = 1
     assert sc.truth.field_model == "IGRF10" and f.field_model == "IGRF9"
     assert (sc.spacecraft.cd, sc.spacecraft.area_to_mass_m2_kg, sc.spacecraft.cr) == (2.0, 0.02, 1.0)
     assert sc.sensor.noise_nT == noise and f.measurement_noise_nT == noise
-    assert f.dynamics == "E" and f.L == L
+    # L of the paper's state and noise, plus the 8 consider parameters of the field error model (derived)
+    assert f.dynamics == "E" and f.L == L + f.n_consider
+    assert f.n_consider == (8 if f.field_model_error_on else 0)
     assert sc.orbit.eccentricity_value == 0.0
     assert (sc.orbit.raan_deg, sc.orbit.arg_perigee_deg, sc.orbit.true_anomaly_deg) == (0.0, 0.0, 0.0)
     assert f.initial_velocity_error_m_s == (0.0, 0.0, 0.0)
