@@ -61,6 +61,35 @@ def igrf() -> IGRFModel:
     return IGRFModel("IGRF9", 13)
 
 
+def test_cache_lookups_equal_the_environment_bit_for_bit(env: Environment) -> None:
+    """Fresh and non-fresh lookups, overlapping requests and period-ahead chunks all give the values of
+    ``Environment.at`` at each time's µs key; a non-fresh lookup evaluates only the absent times."""
+    c = EnvironmentCache(env)
+    a = 100.0 + 3.0 * np.arange(9)
+    first = c.lookup(a, period_s=12.0)
+    n0 = c.n_evaluated
+    b = np.concatenate([a[4:], 5000.5 + 2.0 * np.arange(5), a[:2]])  # mixes cached and new times
+    got = c.lookup(b, fresh=False)
+    assert c.n_evaluated - n0 == 5
+    for times, g in ((a, first), (b, got)):
+        want = env.at(np.rint(times * 1e6) / 1e6)
+        assert np.array_equal(g.m_j2000_to_itrf, want.m_j2000_to_itrf.reshape(-1, 3, 3))
+        assert np.array_equal(g.sun_j2000_m, want.sun_j2000_m.reshape(-1, 3))
+        assert np.array_equal(g.moon_j2000_m, want.moon_j2000_m.reshape(-1, 3))
+    again = c.lookup(b)  # every time cached: nothing evaluated, same values
+    assert c.n_evaluated - n0 == 5
+    assert np.array_equal(again.m_j2000_to_itrf, got.m_j2000_to_itrf)
+    assert np.array_equal(again.decimal_year, got.decimal_year)
+    small = EnvironmentCache(env, chunk_intervals=1, max_entries=6)
+    small.lookup(a[:4])
+    c_new = np.array([a[0], 7000.5, 7002.5, 7004.5])  # a[0]'s chunk is dropped for the new times
+    got = small.lookup(c_new, fresh=False)
+    assert small.n_evaluated == 4 + 3 + 4  # the three absent times, then all four again into one chunk
+    assert np.array_equal(got.m_j2000_to_itrf, env.at(np.rint(c_new * 1e6) / 1e6).m_j2000_to_itrf)
+    keys = EnvironmentCache.keys(np.array([0.0000005, 0.0000015, -2.5e-7, 1.2345675]))
+    assert keys.tolist() == [EnvironmentCache.key(x) for x in (0.0000005, 0.0000015, -2.5e-7, 1.2345675)]
+
+
 def _state(alt_km: float, layout: StateLayout, e: float = 0.001, bstar: float = 0.04) -> np.ndarray:
     r, v = kepler_to_cartesian(RE + alt_km * 1e3, e, math.radians(97.0), 0.3, 0.2, 0.1, 3.986004415e14)
     return np.concatenate([r, v, [bstar] * layout.has_bstar, [7.0, -3.0, 5.0][: layout.n_bias]])

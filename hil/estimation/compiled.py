@@ -916,8 +916,9 @@ class StageArrays:
     of ``(t₀, t₁)`` and nsub (an interval a rounding longer than a multiple of the step gets one sub-step
     more, so the same key with another nsub is another entry); a miss looks up the stage times of
     ``(t₀ + j Δt, t₁ + j Δt)``, j < ``ahead``, Δt = t₁ − t₀, with this nsub in one
-    :meth:`EnvironmentCache.lookup` (the values depend on the time alone, so they are the reference's).
-    At most ``4·ahead`` predictions are kept.
+    :meth:`EnvironmentCache.lookup` that evaluates only the stage times not cached yet (the values depend
+    on the time alone, so they are the reference's).  At most ``4·ahead`` predictions are kept, the
+    oldest dropped first.
     """
 
     def __init__(self, process: OrbitProcessModel, ahead: int = 100) -> None:
@@ -935,8 +936,6 @@ class StageArrays:
         return nsub, h, hit[0], hit[1], hit[2]
 
     def _fill(self, t0: float, t1: float, nsub: int, h: float) -> None:
-        if len(self._d) > 4 * self.ahead:
-            self._d.clear()
         span = t1 - t0
         K = 2 * nsub + 1
         j = np.arange(self.ahead, dtype=np.float64)
@@ -946,13 +945,16 @@ class StageArrays:
         t1s[0] = t1
         stages = t0s[:, None] + (0.5 * h) * np.arange(K, dtype=np.float64)[None, :]
         stages[:, -1] = t1s
-        se = self.process.env_cache.lookup(stages.reshape(-1))
+        se = self.process.env_cache.lookup(stages.reshape(-1), fresh=False)
         ms = se.m_j2000_to_itrf.reshape(self.ahead, K, 3, 3)
         suns = se.sun_j2000_m.reshape(self.ahead, K, 3)
         moons = se.moon_j2000_m.reshape(self.ahead, K, 3)
         for i, (a, b) in enumerate(zip(t0s.tolist(), t1s.tolist(), strict=True)):
             self._d[(EnvironmentCache.key(a), EnvironmentCache.key(b), nsub)] = (
                 np.ascontiguousarray(ms[i]), np.ascontiguousarray(suns[i]), np.ascontiguousarray(moons[i]))
+        d = self._d
+        while len(d) > 4 * self.ahead:  # the oldest first (insertion order)
+            del d[next(iter(d))]
 
 
 def _process_args(proc: OrbitProcessModel) -> tuple[Any, ...]:

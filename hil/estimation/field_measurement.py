@@ -163,7 +163,7 @@ class _SamplePrep:
         if self.period is not None and self.period > 0.0:
             times = t + self.period * np.arange(_PREP_AHEAD, dtype=np.float64)
             times[0] = t
-        se = model.env_cache.lookup(times, period_s=self.period)
+        se = model.env_cache.lookup(times, period_s=self.period, fresh=False)
         try:
             g_all, h_all = igrf.shc.coefficients(se.decimal_year, igrf.max_extrapolation_yr)
         except DataError:

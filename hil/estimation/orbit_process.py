@@ -198,20 +198,28 @@ class EnvironmentCache:
         """Integer-microsecond key of a time."""
         return int(round(float(t_s) * _KEY_PER_S))
 
-    def _compute(self, required: FloatArray, extra: FloatArray) -> None:
-        """Evaluate ``required`` (always, into the new chunk) and the absent ones of ``extra``."""
-        uniq: dict[int, float] = {}
-        for t in required:
-            uniq.setdefault(self.key(t), float(t))
-        for t in extra:
-            k = self.key(t)
-            if k not in self._index and k not in uniq:
-                uniq[k] = float(t)
-        if not uniq:
+    @staticmethod
+    def keys(t_s: FloatArray) -> NDArray[np.int64]:
+        """:meth:`key` of every time of a (K,) array (``rint`` rounds half to even, as ``round``)."""
+        return np.rint(np.asarray(t_s, dtype=np.float64) * _KEY_PER_S).astype(np.int64)
+
+    def _compute(self, required: FloatArray, extra: FloatArray, *, fresh: bool = True) -> None:
+        """Evaluate the absent ones of ``extra`` and the times of ``required``: all of them into the new
+        chunk (``fresh``, so that a lookup of ``required`` finds them in one chunk) or only the absent
+        ones.  The chunk's rows follow the first occurrence of each key, ``required`` first."""
+        kr = self.keys(required)
+        allk = np.concatenate([kr, self.keys(extra)]) if extra.shape[0] else kr
+        _, first = np.unique(allk, return_index=True)
+        first.sort()
+        index = self._index
+        n_req = kr.shape[0] if fresh else 0
+        ks = [k for i, k in zip(first.tolist(), allk[first].tolist(), strict=True)
+              if i < n_req or k not in index]
+        if not ks:
             return
         # Evaluate at the key's own time (not the first caller's float): the geometry then depends on
         # the time alone, never on the history of requests, so a resumed run is bit-identical.
-        tt = np.fromiter(uniq.keys(), dtype=np.float64, count=len(uniq)) / _KEY_PER_S
+        tt = np.array(ks, dtype=np.float64) / _KEY_PER_S
         st = self.env.at(tt)
         dy = np.asarray(self.env.epoch.plus_seconds(tt).decimal_year_utc, dtype=np.float64).reshape(-1)
         cid = self._next_id
@@ -220,23 +228,26 @@ class EnvironmentCache:
         sun = np.ascontiguousarray(np.asarray(st.sun_j2000_m).reshape(-1, 3))
         moon = np.ascontiguousarray(np.asarray(st.moon_j2000_m).reshape(-1, 3))
         self._chunks[cid] = (m, sun, moon, dy)
-        ks = list(uniq)
         for row, k in enumerate(ks):
-            self._index[k] = (cid, row)
+            index[k] = (cid, row)
         self._order.append((cid, ks))
         self.n_evaluated += len(ks)
-        while len(self._index) > self.max_entries and len(self._order) > 1:
+        while len(index) > self.max_entries and len(self._order) > 1:
             old, old_keys = self._order.popleft()
             for k in old_keys:
-                if self._index.get(k, (-1, -1))[0] == old:
-                    del self._index[k]
+                if index.get(k, (-1, -1))[0] == old:
+                    del index[k]
             del self._chunks[old]
 
-    def lookup(self, t_s: ArrayLike, period_s: float | None = None) -> StageEnvironment:
+    def lookup(self, t_s: ArrayLike, period_s: float | None = None, *,
+               fresh: bool = True) -> StageEnvironment:
         """Geometry at the times ``t_s`` (scalar or (K,)); see the class docstring for ``period_s``.
 
-        Fast path (the usual case: every time already cached in one chunk): one fancy-indexed copy
-        per array instead of a Python loop; the values are the same copies either way.
+        ``fresh``: on a miss evaluate every requested time again into one new chunk (then the fast path
+        below serves the next lookups of the same times); ``False``: evaluate only the absent times (for
+        requests that overlap earlier ones a lot, e.g. the RK4 stage times of successive predictions).
+        Fast path (every time cached in one chunk): one fancy-indexed copy per array instead of a Python
+        loop; the values are the same copies either way.
         """
         t = np.atleast_1d(np.asarray(t_s, dtype=np.float64)).reshape(-1)
         tl = t.tolist()
@@ -250,10 +261,14 @@ class EnvironmentCache:
             n_shift = min(self.chunk_intervals, max(1, self.max_entries // (2 * t.shape[0])))
             if period_s is not None and period_s != 0.0 and n_shift > 1:
                 shifts = np.arange(1, n_shift, dtype=np.float64) * float(period_s)
-                self._compute(t, (t[None, :] + shifts[:, None]).reshape(-1))
+                self._compute(t, (t[None, :] + shifts[:, None]).reshape(-1), fresh=fresh)
             else:
+                self._compute(t, t[:0], fresh=fresh)
+            try:
+                locs = [index[k] for k in keys]
+            except KeyError:  # not fresh: a cached time's chunk was dropped to make room for the new one
                 self._compute(t, t[:0])
-            locs = [index[k] for k in keys]
+                locs = [index[k] for k in keys]
         cid0 = locs[0][0] if locs else -1
         if locs and all(loc[0] == cid0 for loc in locs):
             cm, cs, cmo, cd = self._chunks[cid0]
@@ -264,13 +279,16 @@ class EnvironmentCache:
         sun = np.empty((K, 3))
         moon = np.empty((K, 3))
         dy = np.empty(K)
-        for i, loc in enumerate(locs):
-            cid, row = loc
+        cids = np.fromiter((loc[0] for loc in locs), dtype=np.int64, count=K)
+        rows_all = np.fromiter((loc[1] for loc in locs), dtype=np.int64, count=K)
+        for cid in np.unique(cids).tolist():
+            sel = np.flatnonzero(cids == cid)
+            r = rows_all[sel]
             cm, cs, cmo, cd = self._chunks[cid]
-            m[i] = cm[row]
-            sun[i] = cs[row]
-            moon[i] = cmo[row]
-            dy[i] = cd[row]
+            m[sel] = cm[r]
+            sun[sel] = cs[r]
+            moon[sel] = cmo[r]
+            dy[sel] = cd[r]
         return StageEnvironment(m, sun, moon, dy)
 
 

@@ -41,6 +41,8 @@ TRAIL_CHUNK = 50
 _WGS84_A_M = 6378137.0
 _WGS84_B_M = 6356752.314245
 _COLORS = {"estimate": (0.12, 0.47, 0.71), "truth": (0.17, 0.63, 0.17)}
+#: Display rotations computed together on a miss (the next ones of the current cadence, see ``_u``).
+_U_AHEAD = 100
 
 
 def _quat_xyzw(m: np.ndarray) -> tuple[float, float, float, float]:
@@ -84,7 +86,8 @@ class FoxgloveChannels:
         self._earth_sent = False
         self._trail: dict[str, list[list[float]]] = {"estimate": [], "truth": []}
         self._trail_n: dict[str, int] = {"estimate": 0, "truth": 0}
-        self._u_cache: tuple[float, np.ndarray] | None = None
+        self._u_cache: dict[float, np.ndarray] = {}
+        self._u_last: float | None = None
         self._last: tuple[Any, int] | None = None
 
     def schemas(self) -> list[tuple[str, str, str, bytes]]:
@@ -96,9 +99,24 @@ class FoxgloveChannels:
 
     # ----------------------------------------------------------------- helpers
     def _u(self, t: float) -> np.ndarray:
-        if self._u_cache is None or self._u_cache[0] != t:
-            self._u_cache = (t, j2000_to_itrf_matrices([t])[0])
-        return self._u_cache[1]
+        """The display rotation J2000 → ITRF (3, 3) at POSIX time ``t``.
+
+        On a miss the next ``_U_AHEAD`` times of the current cadence (``(t_ms + j·Δ_ms) / 1000``, the
+        codec's ms → s rule) go through one vectorised :func:`~hil.io.geo.j2000_to_itrf_matrices`;
+        that function is elementwise, so a cached matrix has the bits of a single-time call, and a time
+        off the cadence is simply a miss."""
+        last, self._u_last = self._u_last, t
+        hit = self._u_cache.get(t)
+        if hit is not None:
+            return hit
+        tags = [t]
+        if last is not None and t > last:
+            t_ms, d_ms = round(t * 1000.0), round((t - last) * 1000.0)
+            if d_ms > 0 and t_ms / 1000 == t:
+                tags = [(t_ms + j * d_ms) / 1000 for j in range(_U_AHEAD)]
+        us = j2000_to_itrf_matrices(tags)
+        self._u_cache = dict(zip(tags, us, strict=True))
+        return self._u_cache[t]
 
     def _stamp(self, t: float) -> Any:
         from hil.io.schemas import time_ns

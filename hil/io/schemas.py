@@ -185,16 +185,27 @@ def time_ns(t_unix_s: float) -> int:
 
 
 def timestamp(t_unix_s: float) -> dict[str, int]:
-    """Foxglove time ``{sec, nsec}`` of a POSIX time."""
+    """Foxglove time ``{sec, nsec}`` of a POSIX time (a new dict each call)."""
     sec, nsec = divmod(time_ns(t_unix_s), 1_000_000_000)
     return {"sec": sec, "nsec": nsec}
 
 
+#: The last time :func:`iso_utc` formatted and its text (one tuple, replaced whole: safe across threads):
+#: the records of one sample (sample, residual, state, truth, error) share their time tag.
+_ISO_LAST: tuple[float, str] = (math.nan, "")
+
+
 def iso_utc(t_unix_s: float) -> str:
     """ISO-8601 UTC with milliseconds and ``Z`` (POSIX time: no leap second of its own)."""
+    global _ISO_LAST
+    last = _ISO_LAST
+    if t_unix_s == last[0]:
+        return last[1]
     ms = round(t_unix_s * 1000.0)
     d = _UNIX_EPOCH + _dt.timedelta(milliseconds=ms)
-    return d.strftime("%Y-%m-%dT%H:%M:%S") + f".{ms % 1000:03d}Z"
+    text = d.strftime("%Y-%m-%dT%H:%M:%S") + f".{ms % 1000:03d}Z"
+    _ISO_LAST = (t_unix_s, text)
+    return text
 
 
 def _f(x: float | None) -> float | None:
