@@ -124,8 +124,8 @@ TARGETS: dict[str, tuple[str, float]] = {
     "speedup_vs_filterpy": (">=", 100.0),
     "estimate_48h_12s_s": ("<=", 4.0),
     "estimate_48h_12s_pipeline_s": ("<=", 1.0),
-    "service_frames_per_s": (">=", 2000.0),
-    "latency_p99_ms": ("<=", 10.0),
+    "service_frames_per_s": (">=", 8000.0),
+    "latency_p99_ms": ("<=", 5.0),
 }
 #: Samples in a 48 h arc at 12 s (plus the epoch sample).
 SAMPLES_48H_12S = 14_400
