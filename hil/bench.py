@@ -8,9 +8,9 @@ What is measured (all on the shipped recording ``recordings/magsat-1980-02-02``,
 
 * **Filter cost per measurement update** (``ukf_update_us``, ``ekf_update_us``, ``ukf_over_ekf``):
   the recording's scenario turned into the benchmark case (:func:`bench_scenario`: Case E plus one
-  magnetometer bias, ``estimate_bias = "x"``, so L = 13; acquisition mode off; a 1 km / 1 m/s
-  initial error inside a 10 km / 10 m/s P₀ so the EKF converges too; the NIS gate off), built with
-  :func:`hil.estimation.setup.build_filter` as ``ukf`` and as ``ekf``.  One update = what the
+  magnetometer bias, ``estimate_bias = "x"``, so L = 13; the field error model off; acquisition mode
+  off; a 1 km / 1 m/s initial error inside a 10 km / 10 m/s P₀ so the EKF converges too; the NIS gate
+  off), built with :func:`hil.estimation.setup.build_filter` as ``ukf`` and as ``ekf``.  One update = what the
   pipeline does per sample: ``predict(t)``, ``measurement.for_sample(q)``, ``update(|b|, t)``.
   Timed over ``N`` consecutive real samples of the recording (default 300) from a freshly built
   filter, so the environment and IGRF caches are filled inside the timed pass as in a real run;
@@ -185,8 +185,11 @@ def machine_info() -> dict[str, Any]:
 
 
 def bench_scenario(scenario: Any, kind: str) -> Any:
-    """The benchmark case from a recording's scenario (module docstring): Case E + x bias, ``kind``."""
+    """The benchmark case from a recording's scenario (module docstring): Case E + x bias, ``kind``; the
+    field error model off (the case's L stays 13; its consider parameters would add 8 and take the
+    numpy measurement path, :mod:`hil.estimation.compiled`)."""
     f = replace(scenario.filter, type=kind, dynamics="E", estimate_bias="x", measurement=None,
+                field_model_error="off",
                 acquisition=False, initial_position_error_km=(1.0, -1.0, 1.0),
                 initial_velocity_error_m_s=(1.0, 1.0, -1.0), sigma_position_km=10.0, sigma_velocity_m_s=10.0,
                 gate_nis=math.inf)

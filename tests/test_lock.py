@@ -127,6 +127,24 @@ def test_batch_fit_finds_the_orbit_from_500_km_and_says_how_well(recording: Path
     assert np.linalg.norm(err) < 20e3
 
 
+def test_the_batch_hands_the_consider_parameters_over_with_their_correlation(recording: Path) -> None:
+    """The consider batch (field error model): the same fit, a covariance that grows by S P_cc Sᵀ and
+    carries P_xc = S P_cc, still a covariance."""
+    b, samples = _samples(recording, 3.2)
+    c = b.layout.consider
+    assert b.layout.n_consider == 8
+    sig = np.full(8, 5.0)
+    plain = batch_fit(b.process, b.layout, samples, 0.0, b.x0, b.P0)
+    cons = batch_fit(b.process, b.layout, samples, 0.0, b.x0, b.P0, consider_sigma_nT=sig, covariance_scale=2.0)
+    np.testing.assert_array_equal(cons.x0, plain.x0)
+    np.testing.assert_allclose(np.diag(cons.P0)[c], 25.0)
+    grown = cons.P0[:6, :6] - 2.0 * plain.P0[:6, :6]
+    assert np.linalg.eigvalsh(0.5 * (grown + grown.T)).min() > -1e-9 * np.abs(grown).max()
+    assert np.trace(grown[:3, :3]) > 0.0 and np.abs(cons.P0[:6, c]).max() > 0.0
+    full = 0.5 * (cons.P0 + cons.P0.T)
+    assert np.linalg.eigvalsh(full / np.sqrt(np.outer(np.diag(full), np.diag(full)))).min() > 0.0
+
+
 # ---------------------------------------------------- loss, re-acquisition, mode on the zenoh bus
 
 

@@ -108,7 +108,7 @@ def _residuals(process: Any, t0_s: float, X0: FloatArray, samples: Sequence[Batc
 
 
 def _consider_covariance(process: Any, layout: Any, samples: Sequence[BatchSample], t0_s: float, x0: Any,
-                         pidx: NDArray[np.int64], steps: FloatArray, Pp_inv: FloatArray, sigma_c: FloatArray,
+                         pidx: NDArray[np.int64], steps: FloatArray, Pp_inv: Any, sigma_c: FloatArray,
                          P0: FloatArray, covariance_scale: float = 1.0) -> None:
     """Fill ``P0``'s fitted and consider blocks with the consider covariance at ``x0`` (:func:`batch_fit`)."""
     c = layout.consider
