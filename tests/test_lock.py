@@ -135,7 +135,8 @@ def test_the_batch_hands_the_consider_parameters_over_with_their_correlation(rec
     assert b.layout.n_consider == 8
     sig = np.full(8, 5.0)
     plain = batch_fit(b.process, b.layout, samples, 0.0, b.x0, b.P0)
-    cons = batch_fit(b.process, b.layout, samples, 0.0, b.x0, b.P0, consider_sigma_nT=sig, covariance_scale=2.0)
+    cons = batch_fit(b.process, b.layout, samples, 0.0, b.x0, b.P0, consider_sigma_nT=sig,
+                     covariance_scale=2.0)
     np.testing.assert_array_equal(cons.x0, plain.x0)
     np.testing.assert_allclose(np.diag(cons.P0)[c], 25.0)
     grown = cons.P0[:6, :6] - 2.0 * plain.P0[:6, :6]
@@ -143,6 +144,14 @@ def test_the_batch_hands_the_consider_parameters_over_with_their_correlation(rec
     assert np.trace(grown[:3, :3]) > 0.0 and np.abs(cons.P0[:6, c]).max() > 0.0
     full = 0.5 * (cons.P0 + cons.P0.T)
     assert np.linalg.eigvalsh(full / np.sqrt(np.outer(np.diag(full), np.diag(full)))).min() > 0.0
+
+
+def test_a_batch_with_no_fit_is_rejected_not_an_error(recording: Path) -> None:
+    """An arc too short for any stage of the fit: a solution with χ²/dof = inf (rejected), the prior kept."""
+    b, samples = _samples(recording, 0.2)
+    sol = batch_fit(b.process, b.layout, samples[:2], 0.0, b.x0, b.P0)
+    assert math.isinf(sol.chi2_dof) and sol.chi2_dof > 2.0
+    np.testing.assert_array_equal(sol.x0, b.x0)
 
 
 # ---------------------------------------------------- loss, re-acquisition, mode on the zenoh bus

@@ -225,6 +225,10 @@ def batch_fit(process: Any, layout: Any, samples: Sequence[BatchSample], t0_s: f
     cost = best_cost
     prev_xs = best_x
     best = int(np.argmin(cost))
+    if not math.isfinite(float(cost[best])) or not np.any(A_best[best]):
+        # no stage had three samples, or no iterate was ever accepted: no fit (rejected by its χ²)
+        return BatchSolution(float(t0_s), x_prior.copy(), np.array(P_prior, dtype=np.float64), math.inf,
+                             math.inf, len(samples), iterations, best, tuple(float(c) for c in cost))
     x0 = prev_xs[best].copy()
     m = max(m_total, 1)
     data_chi2 = cost[best] - float((x0[pidx] - x_prior[pidx]) @ Pp_inv @ (x0[pidx] - x_prior[pidx]))
