@@ -98,6 +98,7 @@ from hil.can.codec import MagSample, Reject, SampleAssembler, Status
 from hil.errors import DataError, EstimationError, TransportError
 from hil.estimation.acquisition import ModeController
 from hil.estimation.tuning import orbit_period_s, resolve_filter_spec
+from hil.physics.time import cadence_tags
 from hil.scenario import Scenario
 
 FloatArray = NDArray[np.float64]
@@ -615,11 +616,7 @@ class Pipeline:
         last, self._ft_last = self._ft_last, t
         if hit is not None:
             return hit
-        tags = [t]
-        if last is not None and t > last:
-            t_ms, d_ms = round(t * 1000.0), round((t - last) * 1000.0)
-            if d_ms > 0 and t_ms / 1000 == t:
-                tags = [(t_ms + j * d_ms) / 1000 for j in range(_FILTER_TIME_AHEAD)]
+        tags = cadence_tags(t, last, _FILTER_TIME_AHEAD)
         ft = np.asarray(self.timescale.from_unix_utc(np.array(tags)).seconds_since(self.epoch),
                         dtype=np.float64).tolist()
         cache.clear()

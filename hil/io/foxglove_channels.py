@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from hil.io.geo import j2000_to_itrf_matrices
+from hil.physics.time import cadence_tags
 
 __all__ = ["FOXGLOVE_TOPICS", "TRAIL_CHUNK", "FoxgloveChannels"]
 
@@ -109,11 +110,7 @@ class FoxgloveChannels:
         hit = self._u_cache.get(t)
         if hit is not None:
             return hit
-        tags = [t]
-        if last is not None and t > last:
-            t_ms, d_ms = round(t * 1000.0), round((t - last) * 1000.0)
-            if d_ms > 0 and t_ms / 1000 == t:
-                tags = [(t_ms + j * d_ms) / 1000 for j in range(_U_AHEAD)]
+        tags = cadence_tags(t, last, _U_AHEAD)
         us = j2000_to_itrf_matrices(tags)
         self._u_cache = dict(zip(tags, us, strict=True))
         return self._u_cache[t]

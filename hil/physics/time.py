@@ -52,6 +52,7 @@ from hil.errors import DataError
 from hil.physics.constants import DAY_S, J2000_JD, MJD_OFFSET_D, TT_MINUS_TAI_S
 
 __all__ = [
+    "cadence_tags",
     "EarthOrientation",
     "ConstantEOP",
     "IERSEOP",
@@ -572,3 +573,14 @@ class Time:
     def seconds_since(self, other: Time) -> FloatArray:
         """TT seconds from ``other`` to this epoch (broadcast)."""
         return np.asarray(((self.tt_jd1 - other.tt_jd1) + (self.tt_jd2 - other.tt_jd2)) * DAY_S)
+
+
+def cadence_tags(t_s: float, last_s: float | None, n: int) -> list[float]:
+    """The POSIX times a cache filled ahead at ``t_s`` will be asked for: the next ``n`` from ``t_s`` at
+    the step ``t_s − last_s``, ``(t_ms + j·Δ_ms) / 1000`` (the CAN time tag's ms → s rule), when ``t_s``
+    is a whole millisecond after ``last_s``; else just ``[t_s]``."""
+    if last_s is not None and t_s > last_s:
+        t_ms, d_ms = round(t_s * 1000.0), round((t_s - last_s) * 1000.0)
+        if d_ms > 0 and t_ms / 1000 == t_s:
+            return [(t_ms + j * d_ms) / 1000 for j in range(n)]
+    return [t_s]
