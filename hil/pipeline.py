@@ -751,6 +751,7 @@ class Pipeline:
         acquisition is over and ``consider_field_start_h`` has elapsed (docs/guide/scenarios.md: after the
         first orbits
         converge).  Their mean is 0 and stays 0 (zero gain), so this only widens P."""
+        from hil.estimation.setup import CONSIDER_FALLBACK_SIGMA_NT
         from hil.estimation.ukf import FilterState
 
         fs = self.scenario.filter
@@ -768,7 +769,7 @@ class Pipeline:
         k = np.arange(c.start, c.stop)
         fe = self.bundle.field_error
         sig = (np.asarray(fe.consider_sigma_nT) if fe is not None
-               else np.full(k.size, fs.consider_field_sigma_nT or 3.0))
+               else np.full(k.size, fs.consider_field_sigma_nT or CONSIDER_FALLBACK_SIGMA_NT))
         P[k, k] = sig ** 2
         st = f.state
         f.set_state(FilterState(st.t_s, st.x, P, st.n_updates, st.n_rejected, st.n_consecutive_rejected))

@@ -182,6 +182,8 @@ class ModeController:
             return nis
         nu = np.asarray(res.innovation, dtype=np.float64).reshape(-1)
         S = np.asarray(res.S_nominal, dtype=np.float64).reshape(nu.size, nu.size)
+        if nu.size == 1:  # the scalar measurements: no solve in the filter step
+            return float(nu[0] * nu[0] / (S[0, 0] - fe.inflation_nT2))
         S = S - fe.inflation_nT2 * np.eye(nu.size)
         try:
             return float(nu @ np.linalg.solve(S, nu))

@@ -108,19 +108,16 @@ def _residuals(process: Any, t0_s: float, X0: FloatArray, samples: Sequence[Batc
 
 
 def _consider_covariance(process: Any, layout: Any, samples: Sequence[BatchSample], t0_s: float, x0: Any,
-                         pidx: NDArray[np.int64], steps: FloatArray, Pp_inv: Any, sigma_c: FloatArray,
-                         P0: FloatArray, covariance_scale: float = 1.0) -> None:
-    """Fill ``P0``'s fitted and consider blocks with the consider covariance at ``x0`` (:func:`batch_fit`)."""
+                         pidx: NDArray[np.int64], r0: FloatArray, J: FloatArray, A_inv: FloatArray,
+                         sigma_c: FloatArray, P0: FloatArray, covariance_scale: float = 1.0) -> None:
+    """Fill ``P0``'s fitted and consider blocks with the consider covariance at the solution ``x0``, whose
+    whitened residuals ``r0``, their derivatives ``J`` by the fitted parameters and ``A_inv`` the fit
+    already holds (:func:`batch_fit`); only the consider columns J_c are differenced here."""
     c = layout.consider
     cidx = np.arange(c.start, c.stop)
-    p, nc = pidx.size, cidx.size
-    X = np.repeat(x0[None, :], 1 + p + nc, axis=0)
-    X[1 + np.arange(p), pidx] += steps
-    X[1 + p + np.arange(nc), cidx] += _STEP_CONSIDER_NT
-    res = _residuals(process, t0_s, X, samples)
-    J = (res[1 : 1 + p] - res[0][None, :]) / steps[:, None]
-    Jc = (res[1 + p :] - res[0][None, :]) / _STEP_CONSIDER_NT
-    A_inv = np.linalg.inv(J @ J.T + Pp_inv)
+    X = np.repeat(x0[None, :], cidx.size, axis=0)
+    X[np.arange(cidx.size), cidx] += _STEP_CONSIDER_NT
+    Jc = (_residuals(process, t0_s, X, samples) - r0[None, :]) / _STEP_CONSIDER_NT
     S = -A_inv @ (J @ Jc.T)
     Pcc = np.diag(sigma_c**2)
     P0[np.ix_(pidx, pidx)] = A_inv * covariance_scale + S @ Pcc @ S.T
@@ -177,6 +174,8 @@ def batch_fit(process: Any, layout: Any, samples: Sequence[BatchSample], t0_s: f
     best_cost = np.full(n_start, np.inf)
     A_best = np.zeros((n_start, p, p))
     g_best = np.zeros((n_start, p))
+    r_best: list[FloatArray | None] = [None] * n_start   # residuals and ∂r/∂p at each best iterate
+    J_best: list[FloatArray | None] = [None] * n_start
     for frac in ARC_FRACTIONS:
         arc = [s for s, t in zip(samples, times, strict=True) if t - t0_s <= frac * span + 1e-9]
         if len(arc) < 3:
@@ -203,6 +202,7 @@ def batch_fit(process: Any, layout: Any, samples: Sequence[BatchSample], t0_s: f
                     # ∂r/∂p (p, m) by forward differences
                     J = (res[k * (1 + p) + 1: (k + 1) * (1 + p)] - r0[None, :]) / steps[:, None]
                     A_best[k] = J @ J.T + Pp_inv
+                    r_best[k], J_best[k] = r0, J
                     g_best[k] = -(J @ r0) - Pp_inv @ dp
                     lam[k] = max(lam[k] / 5.0, 1e-7)
                     if rel > 1e-4:
@@ -240,8 +240,9 @@ def batch_fit(process: Any, layout: Any, samples: Sequence[BatchSample], t0_s: f
     A_inv = np.linalg.inv(A_best[best])
     P0[np.ix_(pidx, pidx)] = A_inv * covariance_scale
     nc = int(getattr(layout, "n_consider", 0))
-    if consider_sigma_nT is not None and nc:
-        _consider_covariance(process, layout, samples, t0_s, x0, pidx, steps, Pp_inv,
+    r_at, J_at = r_best[best], J_best[best]
+    if consider_sigma_nT is not None and nc and r_at is not None and J_at is not None:
+        _consider_covariance(process, layout, samples, t0_s, x0, pidx, r_at, J_at, A_inv,
                              np.asarray(consider_sigma_nT, dtype=np.float64), P0, covariance_scale)
     return BatchSolution(float(t0_s), x0, P0, float(chi2_dof), float(rms), len(samples), iterations, best,
                          tuple(float(c) for c in cost))

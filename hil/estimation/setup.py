@@ -101,15 +101,12 @@ class FieldError:
     (:func:`~hil.geomag.model_error.equivalent_white_sigma_nT`), nT; ``residual_sample_nT``: the same
     error's 1σ in one sample (what a consistency test of single innovations must expect), nT;
     ``consider_magnitude_nT``: 1σ of |B| from the consider parameters' degrees (what a filter without
-    them, such as the acquisition batch, must add to its noise), nT; ``sigma_by_degree_nT``: the model's
-    σ per coefficient of degree n (index n; zeros without the model)."""
+    them, such as the acquisition batch, must add to its noise), nT."""
 
     consider_sigma_nT: FloatArray
     residual_nT: float
     residual_sample_nT: float
     consider_magnitude_nT: float
-    sigma_by_degree_nT: FloatArray
-
 
     @property
     def inflation_nT2(self) -> float:
@@ -150,7 +147,7 @@ def field_error(f: FilterSpec, decimal_year: float, radius_m: float, inclination
     else:
         resid = sample = 0.0
     low = magnitude_sigma_nT(per_degree, radius_m, inclination_deg, range(1, deg + 1)) if deg else 0.0
-    return FieldError(consider, resid, sample, low, s)
+    return FieldError(consider, resid, sample, low)
 
 
 def consider_initial_sigma_nT(f: FilterSpec, fe: FieldError) -> FloatArray:
@@ -243,7 +240,7 @@ def build_filter(scenario: Scenario, *, field_nmax: int | None = None,
     step in numba kernels, :mod:`hil.estimation.compiled`) or ``"reference"`` (the numpy filters of
     :mod:`hil.estimation.ukf` and :mod:`hil.estimation.ekf`, which define the result).
     """
-    from hil.estimation.tuning import resolve_filter_spec
+    from hil.estimation.tuning import orbit_period_s, resolve_filter_spec
 
     f = resolve_filter_spec(scenario)
     scenario = replace(scenario, filter=f)
@@ -275,7 +272,7 @@ def build_filter(scenario: Scenario, *, field_nmax: int | None = None,
         axis = dipole_axis_itrf(*igrf.coefficients(float(np.asarray(epoch.decimal_year_utc))))
     o = scenario.orbit
     year = float(np.asarray(epoch.decimal_year_utc))
-    period = 2.0 * math.pi * math.sqrt(o.semi_major_axis_m**3 / force.gravity.gm_m3_s2)
+    period = orbit_period_s(o.semi_major_axis_m, force.gravity.gm_m3_s2)
     fe = field_error(f, year, o.semi_major_axis_m, float(o.inclination_deg), period,
                      float(scenario.sample_interval_s))
     sigma_meas = math.hypot(f.measurement_noise_nT, fe.residual_nT)

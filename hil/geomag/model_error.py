@@ -87,9 +87,9 @@ def newest_main_field_epoch(name: str) -> float:
 
 
 def _rms_by_degree(dg: FloatArray, dh: FloatArray) -> FloatArray:
-    """(NMAX + 1,) mean square per coefficient of degree n (index 0 unused)."""
+    """(NMAX + 1,) mean square per coefficient of degree n (index 0 unused; 0 above the arrays' degree)."""
     out = np.zeros(NMAX + 1)
-    for n in range(1, NMAX + 1):
+    for n in range(1, min(NMAX + 1, dg.shape[0])):
         d = np.concatenate([dg[n, : n + 1], dh[n, 1 : n + 1]])
         out[n] = float(np.mean(d**2))
     return out
@@ -117,13 +117,9 @@ def degree_error_table() -> dict[str, FloatArray]:
             g1, h1 = m.coefficients(t0 + dt)
             g2, h2 = ref.coefficients(t0 + dt)
             n1 = min(g1.shape[0], g2.shape[0])
-            dg = np.zeros((NMAX + 1, NMAX + 1))
-            dh = np.zeros((NMAX + 1, NMAX + 1))
-            dg[:n1, :n1] = g1[:n1, :n1] - g2[:n1, :n1]
-            dh[:n1, :n1] = h1[:n1, :n1] - h2[:n1, :n1]
             rows_dt.append(float(dt))
             rows_prov.append(0.0 if main_field_is_definitive(name) else 1.0)
-            rows_ms.append(_rms_by_degree(dg, dh))
+            rows_ms.append(_rms_by_degree(g1[:n1, :n1] - g2[:n1, :n1], h1[:n1, :n1] - h2[:n1, :n1]))
     dt_arr = np.asarray(rows_dt)
     ms = np.asarray(rows_ms)
     mf = np.zeros(NMAX + 1)
@@ -143,11 +139,7 @@ def degree_error_table() -> dict[str, FloatArray]:
     for k in range(1, len(cs) - 1):
         dg = (cs[k + 1][0] - 2.0 * cs[k][0] + cs[k - 1][0]) / 25.0
         dh = (cs[k + 1][1] - 2.0 * cs[k][1] + cs[k - 1][1]) / 25.0
-        pad_g = np.zeros((NMAX + 1, NMAX + 1))
-        pad_h = np.zeros((NMAX + 1, NMAX + 1))
-        n1 = min(dg.shape[0], NMAX + 1)
-        pad_g[:n1, :n1], pad_h[:n1, :n1] = dg[:n1, :n1], dh[:n1, :n1]
-        acc_ms += _rms_by_degree(pad_g, pad_h)
+        acc_ms += _rms_by_degree(dg, dh)
     acc = np.sqrt(acc_ms / (len(cs) - 2))
     interp = acc * 25.0 / (2.0 * math.sqrt(30.0))
     out = {"sigma_mf_nT": mf, "sigma_sv_nT_yr": sv, "sigma_interp_nT": interp}
