@@ -776,7 +776,7 @@ def _save_track(work: Path, tag: str, arrays: dict[str, Any]) -> str:
     d.mkdir(parents=True, exist_ok=True)
     p = d / f"{tag}.npz"
     np.savez_compressed(p, **arrays)
-    return str(p)
+    return str(p.relative_to(work))
 
 
 def _one_run(spec: RunSpec, rec_dir: Path, work: Path) -> dict[str, Any]:
@@ -1224,17 +1224,21 @@ def render_markdown(res: dict[str, Any]) -> str:
 # --------------------------------------------------------------------------------------------------
 
 
-def _load(path: str | None) -> dict[str, Any] | None:
+def _load(path: str | None, work: Path | None = None) -> dict[str, Any] | None:
+    """A saved track: ``path`` as results.json holds it, relative to the work directory ``work``."""
     import numpy as np
 
-    if not path or not Path(path).is_file():
+    if not path:
         return None
-    with np.load(path) as z:
+    full = Path(path) if work is None else Path(work) / path
+    if not full.is_file():
+        return None
+    with np.load(full) as z:
         return {k: z[k] for k in z.files}
 
 
 def _track_of(res: dict[str, Any], row_id: str, regime: str = "paper",
-              seed: int | None = None) -> dict[str, Any] | None:
+              seed: int | None = None, work: Path | None = None) -> dict[str, Any] | None:
     row = next((r for r in res["rows"] if r["id"] == row_id), None)
     if row is None or regime not in row["regimes"]:
         return None
@@ -1242,17 +1246,19 @@ def _track_of(res: dict[str, Any], row_id: str, regime: str = "paper",
     if not runs:
         return None
     run = next((r for r in runs if r["seed"] == seed), runs[0]) if seed is not None else runs[0]
-    return _load(run.get("track_file"))
+    return _load(run.get("track_file"), work)
 
 
-def draw_figures(res: dict[str, Any], out_dir: str | Path) -> list[str]:
-    """Figs. 1–5 of the paper from the saved tracks (seed 1 / the MAGSAT recording); returns the PNGs."""
+def draw_figures(res: dict[str, Any], out_dir: str | Path, work: Path | None = None) -> list[str]:
+    """Figs. 1–5 of the paper from the saved tracks (seed 1 / the MAGSAT recording) under the work
+    directory ``work`` (default :func:`_default_work`); returns the PNGs."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     out = Path(out_dir)
+    work = _default_work() if work is None else Path(work)
     made: list[str] = []
     styles = [("k", "-"), ("0.45", "--"), ("k", ":"), ("0.3", "-."), ("0.6", "-")]
 
@@ -1270,8 +1276,8 @@ def draw_figures(res: dict[str, Any], out_dir: str | Path) -> list[str]:
         made.append(str(p))
 
     # Fig. 1: Cases A–E at 400 km
-    tracks = {c["case"]: _load(c.get("track_file")) for c in res.get("fig1_cases", [])}
-    tracks["E"] = _track_of(res, "table2-400km")
+    tracks = {c["case"]: _load(c.get("track_file"), work) for c in res.get("fig1_cases", [])}
+    tracks["E"] = _track_of(res, "table2-400km", work=work)
     if any(v is not None for v in tracks.values()):
         fig, ax = plt.subplots(figsize=(7, 4.2))
         for (case, tr), (col, ls) in zip(sorted(tracks.items()), styles, strict=False):
@@ -1284,7 +1290,7 @@ def draw_figures(res: dict[str, Any], out_dir: str | Path) -> list[str]:
         ax.set_title("Fig. 1: Cases A–E, 400 km, i 98.3° (paper regime, seed 1)", fontsize=9)
         finish(fig, ax, "fig1_cases_400km.png")
     # Fig. 2: inclinations
-    inc = [(i, _track_of(res, f"table3-i{i}")) for i in (0, 30, 60, 90)]
+    inc = [(i, _track_of(res, f"table3-i{i}", work=work)) for i in (0, 30, 60, 90)]
     if any(t is not None for _, t in inc):
         fig, ax = plt.subplots(figsize=(7, 4.2))
         for (i, tr), (col, ls) in zip(inc, styles, strict=False):
@@ -1295,7 +1301,8 @@ def draw_figures(res: dict[str, Any], out_dir: str | Path) -> list[str]:
         ax.set_title("Fig. 2: 400 km, e = 0 (thin: σ_pos; paper regime, seed 1)", fontsize=9)
         finish(fig, ax, "fig2_inclinations.png")
     # Fig. 3: bias estimation
-    no, yes = _track_of(res, "table4-bias50-noest"), _track_of(res, "table4-bias50-est")
+    no = _track_of(res, "table4-bias50-noest", work=work)
+    yes = _track_of(res, "table4-bias50-est", work=work)
     if no is not None or yes is not None:
         fig, (ax, ax2) = plt.subplots(2, 1, figsize=(7, 5.6), sharex=True,
                                       gridspec_kw={"height_ratios": [2, 1]})
@@ -1317,7 +1324,7 @@ def draw_figures(res: dict[str, Any], out_dir: str | Path) -> list[str]:
     # Fig. 4: R/A/C at 40 s
     panels = [("table5-ekf-40s-equatorial", "EKF, i = 0°"), ("table5-ukf-40s-equatorial", "UKF, i = 0°"),
               ("table5-ekf-40s", "EKF, i = 98.3°"), ("table5-ukf-40s", "UKF, i = 98.3°")]
-    trs = [(_track_of(res, rid), lab) for rid, lab in panels]
+    trs = [(_track_of(res, rid, work=work), lab) for rid, lab in panels]
     if any(t is not None for t, _ in trs):
         fig, axes = plt.subplots(2, 2, figsize=(9, 6), sharex=True)
         for ax, (tr, lab) in zip(axes.ravel(), trs, strict=True):
@@ -1341,7 +1348,7 @@ def draw_figures(res: dict[str, Any], out_dir: str | Path) -> list[str]:
         plt.close(fig)
         made.append(str(p))
     # Fig. 5: MAGSAT
-    mg = [(rid, _track_of(res, rid, "realistic", MAGSAT_RECORDING_SEED)) for rid in
+    mg = [(rid, _track_of(res, rid, "realistic", MAGSAT_RECORDING_SEED, work=work)) for rid in
           ("magsat-ekf-12s", "magsat-ukf-12s", "magsat-ekf-60s", "magsat-ukf-60s")]
     if any(t is not None for _, t in mg):
         fig, ax = plt.subplots(figsize=(7, 4.2))
@@ -1424,10 +1431,10 @@ def register(subparsers: Any) -> None:
     p.set_defaults(func=run)
 
 
-def _write(res: dict[str, Any], out: Path, figures: bool) -> str:
+def _write(res: dict[str, Any], out: Path, figures: bool, work: Path | None = None) -> str:
     out.mkdir(parents=True, exist_ok=True)
     if figures:
-        res["figures"] = [Path(f).name for f in draw_figures(res, out)]
+        res["figures"] = [Path(f).name for f in draw_figures(res, out, work)]
     md = render_markdown(res)
     (out / "results.json").write_text(json.dumps(res, indent=1, allow_nan=False, default=str) + "\n",
                                       encoding="utf-8")
@@ -1448,7 +1455,7 @@ def run(args: argparse.Namespace) -> int:
             res = json.loads(f.read_text(encoding="utf-8"))
         else:
             raise ConfigError(f"--figures-only: neither {raw_file} nor {f} found (run `hil paper` first)")
-        print(_write(res, out, figures=not args.no_figures))
+        print(_write(res, out, figures=not args.no_figures, work=work))
         return 0
     if args.jobs is not None and args.jobs < 1:
         raise ConfigError(f"--jobs {args.jobs}: need ≥ 1", key="jobs")
@@ -1481,7 +1488,7 @@ def run(args: argparse.Namespace) -> int:
            "git_commit": commit, "job_results": results}
     (work / RAW_RESULTS).write_text(json.dumps(raw, default=str) + "\n", encoding="utf-8")
     res = _results_from_raw(raw)
-    md = _write(res, out, figures=not args.no_figures)
+    md = _write(res, out, figures=not args.no_figures, work=work)
     print(md)
     _note(f"hil paper: wrote {out / 'results.json'} and {out / 'results.md'} in {wall:.0f} s")
     return 0

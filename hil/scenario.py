@@ -106,6 +106,9 @@ FIELD_MODELS: tuple[str, ...] = ("IGRF3", "IGRF4", "IGRF8", "IGRF9", "IGRF10", "
 GRAVITY_MODELS: dict[str, int] = {"EGM96": 70, "JGM3": 70}
 #: The paper's dynamic models (Table 1).
 DYNAMICS_CASES: tuple[str, ...] = ("A", "B", "C", "D", "E")
+#: Degree of the Gauss-coefficient corrections the filter estimates when it flies the field error model
+#: (``consider_field_degree`` unset; docs/field-model-error.md).
+DERIVED_CORRECTION_DEGREE = 4
 #: Filter gravity field (degree, order) per case (paper Table 1): A 20×20, B 2×0, C 4×4, D 2×0, E 4×4.
 DEFAULT_GRAVITY_BY_CASE: dict[str, tuple[int, int]] = {
     "A": (20, 20),
@@ -237,6 +240,11 @@ class _Check:
 
     def boolean(self, name: str) -> bool:
         return _boolean(getattr(self.obj, name), self.key(name))
+
+    def opt_boolean(self, name: str) -> bool | None:
+        if getattr(self.obj, name) is None:
+            return None
+        return self.boolean(name)
 
     def choice(self, name: str, allowed: tuple[str, ...]) -> str:
         return _choice(getattr(self.obj, name), self.key(name), allowed)
@@ -599,21 +607,30 @@ class FilterSpec:
     ``field_model_error``            "derived"      the field model's own error (hil.geomag.model_error:
                                                     σ per degree from the spread of the IGRF
                                                     generations, growing with time since the
-                                                    model's epoch): derived = consider parameters on
-                                                    degrees 1–2 with those σ plus the |B| error of
-                                                    degrees 3–13 in the measurement noise; off = none
+                                                    model's epoch): derived = estimated corrections
+                                                    to degrees 1–4 with those σ, the rotation of
+                                                    the degrees above, and their |B| error in the
+                                                    measurement noise; off = none
                                                     (tuning = "paper": off)
-    ``consider_field_degree``        derived        Schmidt consider parameters on the filter field's
-                                                    Gauss coefficients of degree 1 (3) or 1–2 (8);
-                                                    0 = off, [0, 2]; derived: 2 with the field
+    ``consider_field_degree``        derived        corrections to the filter field's Gauss
+                                                    coefficients of degrees 1..D (D (D + 2) states),
+                                                    0 = off, [0, 6]; derived: 4 with the field
                                                     error model, else 0
-    ``consider_field_sigma_nT``      derived        their a-priori 1σ, nT, (0, 1e4]; derived: the
-                                                    error model's σ per degree (3.0 without it)
+    ``field_correction``             derived        how they are flown: "estimate" (updated) or
+                                                    "consider" (Schmidt, zero gain); derived:
+                                                    estimate with the field error model, else
+                                                    consider
+    ``field_rotation``               derived        a state ψ (µrad): the rotation about the ITRF z
+                                                    axis of the degrees above the corrections;
+                                                    derived: on with the field error model
+    ``consider_field_sigma_nT``      derived        the corrections' a-priori 1σ, nT, (0, 1e4];
+                                                    derived: the error model's σ per degree (3.0
+                                                    without it)
     ``field_error_residual_nT``      derived        1σ of |B| added in quadrature to the measurement
-                                                    noise for the degrees the consider parameters
-                                                    leave out, nT, [0, 1e4]; derived: the error
-                                                    model's degrees above consider_field_degree
-                                                    at the orbit (0 without it)
+                                                    noise for the degrees the corrections leave
+                                                    out, nT, [0, 1e4]; derived: the error model's
+                                                    degrees above consider_field_degree at the
+                                                    orbit (0 without it)
     ``consider_field_start_h``       0.0            switch them on this long after the start, h, and
                                                     not before acquisition ends; until then their σ
                                                     is 1e-6 nT (no effect), [0, 1e4]
@@ -677,6 +694,8 @@ class FilterSpec:
     case_a_bstar_error: float = 0.2
     field_model_error: str | None = None
     consider_field_degree: int | None = None
+    field_correction: str | None = None
+    field_rotation: bool | None = None
     consider_field_sigma_nT: float | None = None
     field_error_residual_nT: float | None = None
     consider_field_start_h: float = 0.0
@@ -696,7 +715,9 @@ class FilterSpec:
         c.choice("field_model", FIELD_MODELS)
         bias = c.choice("estimate_bias", tuple(_N_BIAS))
         c.opt_choice("field_model_error", ("derived", "off"))
-        c.opt_integer("consider_field_degree", lo=0, hi=2)
+        c.opt_integer("consider_field_degree", lo=0, hi=6)
+        c.opt_choice("field_correction", ("consider", "estimate"))
+        c.opt_boolean("field_rotation")
         c.opt_number("consider_field_sigma_nT", lo=0.0, hi=1e4, lo_open=True)
         c.opt_number("field_error_residual_nT", lo=0.0, hi=1e4)
         c.number("consider_field_start_h", lo=0.0, hi=1e4)
@@ -821,15 +842,33 @@ class FilterSpec:
 
     @property
     def resolved_consider_degree(self) -> int:
-        """``consider_field_degree``, or when unset 2 with the field error model and 0 without."""
+        """``consider_field_degree``, or when unset :data:`DERIVED_CORRECTION_DEGREE` with the field error
+        model and 0 without."""
         if self.consider_field_degree is not None:
             return int(self.consider_field_degree)
-        return 2 if self.field_model_error_on else 0
+        return DERIVED_CORRECTION_DEGREE if self.field_model_error_on else 0
+
+    @property
+    def resolved_field_correction(self) -> str:
+        """``field_correction``, or when unset ``"estimate"`` with the field error model and
+        ``"consider"`` without (the explicit consider parameters of a filter that flies no error model)."""
+        if self.field_correction is not None:
+            return self.field_correction
+        return "estimate" if self.field_model_error_on else "consider"
 
     @property
     def n_consider(self) -> int:
-        """Number of consider parameters: 0, 3 (degree 1) or 8 (degrees 1–2)."""
-        return {0: 0, 1: 3, 2: 8}[self.resolved_consider_degree]
+        """Number of field-model correction states: D (D + 2) for the degrees 1..D, plus 1 for the field
+        rotation."""
+        d = self.resolved_consider_degree
+        return d * (d + 2) + int(self.resolved_field_rotation)
+
+    @property
+    def resolved_field_rotation(self) -> bool:
+        """``field_rotation``, or when unset on with the field error model and off without."""
+        if self.field_rotation is not None:
+            return bool(self.field_rotation)
+        return self.field_model_error_on
 
     @property
     def n_external(self) -> int:

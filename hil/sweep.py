@@ -1,6 +1,6 @@
 """``hil sweep``: the default filter on random LEO orbits, judged against its own information bound.
 
-    hil sweep --runs N --seed S [--regime paper|realistic|both] [--duration-h H]
+    hil sweep --runs N --seed S [--regime paper|realistic|both] [--duration-h H] [--measurement vector]
               [--jobs J | --scheduler ADDRESS] --out DIR [--work DIR] [--no-figure] [--resume]
 
 From the seed, :func:`draw_scenarios` draws N orbits over the envelope the defaults are meant for: perigee
@@ -11,7 +11,9 @@ runs (then ``estimate_bias = "xyz"``), A/m 0.005–0.03 m²/kg, initial position
 direction and a velocity error of up to 1 m/s per km of it (up to 1 km/s), in a random direction. The
 scenario's ``[filter]`` names only the filter, the dynamics (Case E), the field model (IGRF9 paper regime,
 IGRF8 realistic), the bias states, the initial error and the measurement noise: every other key takes its
-derived default (:mod:`hil.estimation.tuning`).
+derived default (:mod:`hil.estimation.tuning`).  ``--measurement vector`` flies the same draws with the
+vector measurement and the attitude of each frame, whose knowledge error (1σ per axis) is drawn apart,
+0.005–0.05° (the filter's noise adds it: :func:`hil.estimation.setup.attitude_sigma_nT`).
 
 Each run (a dask job, :mod:`hil.campaign`) makes its recording with ``firmware-sim generate`` (a
 subprocess: ``hil`` never imports the truth models), runs the service's pipeline over it, and runs the
@@ -68,6 +70,8 @@ REGIME_FIELD = {"paper": "IGRF9", "realistic": "IGRF8"}
 REGIME_YEARS = {"paper": (1998.0, 1999.99), "realistic": (2000.0, 2003.99)}
 FORMAT = "magnav-hil-sweep/1"
 LOW_INCLINATION_DEG = 20.0
+#: Attitude knowledge error of the vector runs, 1σ per axis, deg (uniform; star-tracker class).
+VECTOR_ATTITUDE_NOISE_DEG = (0.005, 0.05)
 
 
 def _epoch(year: float, hour: int) -> str:
@@ -80,16 +84,21 @@ def _epoch(year: float, hour: int) -> str:
     return d.strftime("%Y-%m-%dT%H:00:00Z")
 
 
-def draw_scenarios(n: int, seed: int, regime: str, duration_h: float = 48.0) -> list[dict[str, Any]]:
+def draw_scenarios(n: int, seed: int, regime: str, duration_h: float = 48.0,
+                   measurement: str = "scalar") -> list[dict[str, Any]]:
     """N scenario dicts (``hil.scenario`` TOML layout) drawn from ``seed`` (module docstring).
 
     The draw of run k does not depend on N or on the regime except through the filter's field model and
-    the epoch range, so ``--runs 10`` is the first ten of ``--runs 100``.
+    the epoch range, so ``--runs 10`` is the first ten of ``--runs 100``.  ``measurement = "vector"``:
+    the same orbits, sensors and initial errors, flown with the vector measurement and an attitude
+    knowledge error drawn apart (:data:`VECTOR_ATTITUDE_NOISE_DEG`).
     """
     import numpy as np
 
     if regime not in REGIME_FIELD:
         raise ConfigError(f"--regime {regime!r}: allowed {', '.join(REGIME_FIELD)}", key="regime")
+    if measurement not in ("scalar", "vector"):
+        raise ConfigError(f"--measurement {measurement!r}: allowed scalar, vector", key="measurement")
     out = []
     for k in range(n):
         rng = np.random.default_rng([int(seed), k])
@@ -107,8 +116,13 @@ def draw_scenarios(n: int, seed: int, regime: str, duration_h: float = 48.0) -> 
         uv = rng.standard_normal(3)
         uv /= np.linalg.norm(uv)
         ev_m_s = float(rng.uniform(0.0, 1.0)) * er_km
+        att_deg = 0.0
+        if measurement == "vector":
+            lo_att, hi_att = VECTOR_ATTITUDE_NOISE_DEG
+            att_deg = round(float(np.random.default_rng([int(seed), k, 1]).uniform(lo_att, hi_att)), 4)
+        tag = "" if measurement == "scalar" else "vector-"
         out.append({
-            "name": f"sweep-{regime}-s{seed}-{k:03d}", "epoch": _epoch(year, hour),
+            "name": f"sweep-{regime}-{tag}s{seed}-{k:03d}", "epoch": _epoch(year, hour),
             "duration_h": float(duration_h),
             "sample_interval_s": dt_s,
             "orbit": {"perigee_altitude_km": round(hp, 1),
@@ -120,13 +134,14 @@ def draw_scenarios(n: int, seed: int, regime: str, duration_h: float = 48.0) -> 
             "spacecraft": {"cd": 2.2, "area_to_mass_m2_kg": round(float(rng.uniform(0.005, 0.03)), 4),
                            "cr": 1.3},
             "truth": {"field_model": "IGRF10"},
-            "sensor": {"noise_nT": noise, "bias_nT": b, "attitude": "nadir", "attitude_noise_deg": 0.0,
+            "sensor": {"noise_nT": noise, "bias_nT": b, "attitude": "nadir", "attitude_noise_deg": att_deg,
                        "seed": int(rng.integers(1, 2**31 - 1))},
             "filter": {"type": "ukf", "dynamics": "E", "field_model": REGIME_FIELD[regime],
                        "estimate_bias": "xyz" if bias else "none",
                        "initial_position_error_km": [round(float(x), 3) for x in u * er_km],
                        "initial_velocity_error_m_s": [round(float(x), 3) for x in uv * ev_m_s],
-                       "measurement_noise_nT": noise},
+                       "measurement_noise_nT": noise,
+                       **({"measurement": "vector"} if measurement == "vector" else {})},
         })
     return out
 
@@ -236,6 +251,8 @@ def run_one(job: dict[str, Any]) -> dict[str, Any]:
                              "epoch": scenario.epoch_utc, "sample_interval_s": scenario.sample_interval_s,
                              "orbit": sc_dict["orbit"], "noise_nT": sc_dict["sensor"]["noise_nT"],
                              "bias_nT": sc_dict["sensor"]["bias_nT"],
+                             "measurement": sc_dict["filter"].get("measurement", "scalar"),
+                             "attitude_noise_deg": sc_dict["sensor"]["attitude_noise_deg"],
                              "estimate_bias": sc_dict["filter"]["estimate_bias"],
                              "initial_position_error_km": sc_dict["filter"]["initial_position_error_km"],
                              "initial_velocity_error_m_s": sc_dict["filter"]["initial_velocity_error_m_s"],
@@ -452,6 +469,8 @@ def register(subparsers: Any) -> None:
     p.add_argument("--regime", choices=("paper", "realistic", "both"), default="paper",
                    help="paper = filter IGRF9, realistic = IGRF8, both (default paper)")
     p.add_argument("--duration-h", type=float, default=48.0, help="arc length, h (default 48)")
+    p.add_argument("--measurement", choices=("scalar", "vector"), default="scalar",
+                   help="scalar |B| (default) or the vector with the attitude of each frame")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--jobs", type=int, default=None, help="local cluster workers (default: the cores)")
     g.add_argument("--scheduler", default=None, metavar="ADDRESS",
@@ -507,7 +526,8 @@ def run(args: argparse.Namespace) -> int:
         work = Path(args.work)
     jobs: list[dict[str, Any]] = [{"index": k, "regime": regime, "scenario": sc, "work": str(work)}
             for regime in regimes
-            for k, sc in enumerate(draw_scenarios(args.runs, args.seed, regime, args.duration_h))]
+            for k, sc in enumerate(draw_scenarios(args.runs, args.seed, regime, args.duration_h,
+                                                  getattr(args, "measurement", "scalar")))]
 
     def describe(i: int, r: dict[str, Any]) -> str:
         if r.get("error"):
@@ -547,7 +567,7 @@ def run(args: argparse.Namespace) -> int:
              else f"a local cluster ({args.jobs or 'all'} workers)")
     cmd = " ".join(["hil", "sweep", *sys.argv[2:]]) if len(sys.argv) > 2 else "hil sweep"
     res = {"format": FORMAT, "seed": args.seed, "n_runs": len(runs), "n_planned": len(jobs),
-           "regimes": list(regimes),
+           "regimes": list(regimes), "measurement": getattr(args, "measurement", "scalar"),
            "duration_h": args.duration_h, "wall_s": wall, "where": where, "command": cmd,
            "summary": summarize(runs), "runs": runs}
     res = json.loads(encode_json(res))  # non-finite numbers → null (hil.io.schemas)

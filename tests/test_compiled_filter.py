@@ -91,6 +91,7 @@ def test_ukf_pipeline_matches_reference(scenario: Scenario) -> None:
 def test_ukf_consider_rsw_vector_bias_matches_reference(scenario: Scenario) -> None:
     """Schmidt consider states switched on mid-run, RSW process noise, three bias states."""
     f = replace(scenario.filter, consider_field_degree=1, consider_field_start_h=0.2,
+                field_correction="consider", field_rotation=False,
                 process_noise_acc_rsw_m_s2=(2e-5, 1e-6, 2e-5), estimate_bias="xyz", acquisition=False,
                 initial_position_error_km=(2.0, -2.0, 2.0), initial_velocity_error_m_s=(2.0, 2.0, -2.0),
                 sigma_position_km=10.0, sigma_velocity_m_s=10.0)
@@ -131,7 +132,8 @@ def test_set_state_and_scaling_take_effect(scenario: Scenario) -> None:
     assert r_cmp.accepted == r_ref.accepted
     assert math.isclose(r_cmp.nis, r_ref.nis, rel_tol=TOL)
     assert math.isclose(float(r_cmp.S[0, 0]), float(r_ref.S[0, 0]), rel_tol=TOL)
-    np.testing.assert_allclose(x_cmp, x_ref, rtol=TOL)
+    # field corrections not yet switched on move by ~1e-17 nT: rounding, held to 1e-12 absolute (m, m/s, nT)
+    np.testing.assert_allclose(x_cmp, x_ref, rtol=TOL, atol=1e-12)
     np.testing.assert_allclose(P_cmp, P_ref, rtol=1e-8, atol=1e-9 * float(np.abs(P_ref).max()))
 
 

@@ -24,7 +24,11 @@ from hil.estimation.setup import CONSIDER_OFF_SIGMA_NT, build_filter
 from hil.estimation.state_layout import StateLayout
 from hil.estimation.ukf import FilterState, UnscentedKalmanFilter
 from hil.geomag.igrf import field_itrf_nT
-from hil.geomag.low_degree import COEFFICIENT_LABELS, n_coefficients, unit_coefficient_fields_itrf_nT
+from hil.geomag.low_degree import (
+    COEFFICIENT_LABELS,
+    n_coefficients,
+    unit_coefficient_fields_itrf_nT,
+)
 from hil.scenario import parse_scenario
 
 RTOL = 1e-9
@@ -40,27 +44,28 @@ def _points(n: int = 40, seed: int = 3) -> np.ndarray:
     return u * rng.uniform(6.5e6, 9.0e6, (n, 1))
 
 
-@pytest.mark.parametrize("k", range(8))
+@pytest.mark.parametrize("k", range(15))
 def test_unit_coefficient_field_equals_the_general_synthesis(k: int) -> None:
     """Each closed-form basis field = hil.geomag.igrf synthesis with that one coefficient at 1 nT."""
     r = _points()
     lab = COEFFICIENT_LABELS[k]
-    g, h = np.zeros((3, 3)), np.zeros((3, 3))
+    g, h = np.zeros((4, 4)), np.zeros((4, 4))
     (g if lab[0] == "g" else h)[int(lab[1]), int(lab[2])] = 1.0
-    ref = field_itrf_nT(r, g, h, 2)
-    got = unit_coefficient_fields_itrf_nT(r, 2)[:, k]
+    ref = field_itrf_nT(r, g, h, 3)
+    got = unit_coefficient_fields_itrf_nT(r, 3)[:, k]
     np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
-    # single point in, (K, 3) out; degree 1 is the first three of degree 2
-    np.testing.assert_array_equal(unit_coefficient_fields_itrf_nT(r[0], 2)[k], got[0])
-    if k < 3:
-        np.testing.assert_array_equal(unit_coefficient_fields_itrf_nT(r, 1)[:, k], got)
+    # single point in, (K, 3) out; a lower degree is the first coefficients of a higher one
+    np.testing.assert_array_equal(unit_coefficient_fields_itrf_nT(r[0], 3)[k], got[0])
+    for lower in (1, 2):
+        if k < n_coefficients(lower):
+            np.testing.assert_array_equal(unit_coefficient_fields_itrf_nT(r, lower)[:, k], got)
 
 
 def test_basis_sizes_and_bad_degree() -> None:
-    assert (n_coefficients(1), n_coefficients(2)) == (3, 8)
+    assert (n_coefficients(1), n_coefficients(2), n_coefficients(3)) == (3, 8, 15)
     assert unit_coefficient_fields_itrf_nT(_points(5), 1).shape == (5, 3, 3)
     with pytest.raises(ConfigError):
-        n_coefficients(3)
+        n_coefficients(7)
 
 
 # ------------------------------------------------------------------- Schmidt update, linear problem
@@ -167,6 +172,8 @@ kappa = 0.0
 acquisition = false
 consider_field_degree = 2
 consider_field_sigma_nT = 3.0
+field_correction = "consider"
+field_rotation = false
 """
 
 
@@ -176,7 +183,7 @@ def test_scalar_model_adds_the_corrections_of_the_gauss_coefficients() -> None:
     b = build_filter(parse_scenario(SCEN))
     lay = b.layout
     assert lay.n == 15 and lay.consider == slice(7, 15) and b.filter.consider == lay.consider
-    assert lay.state_labels[7:] == tuple(f"consider_d{c}_nT" for c in COEFFICIENT_LABELS)
+    assert lay.state_labels[7:] == tuple(f"consider_d{c}_nT" for c in COEFFICIENT_LABELS[:8])
     assert np.allclose(np.diag(b.P0)[7:], 9.0)
     t_s = 600.0
     x = b.x0.copy()
@@ -186,7 +193,7 @@ def test_scalar_model_adds_the_corrections_of_the_gauss_coefficients() -> None:
     r_itrf = M @ x[lay.r]
     y, H = b.measurement.predict_with_jacobian(x, t_s)
     assert y[0] == pytest.approx(float(np.linalg.norm(field_itrf_nT(r_itrf, g0, h0))), rel=1e-12)
-    for k, lab in enumerate(COEFFICIENT_LABELS):
+    for k, lab in enumerate(COEFFICIENT_LABELS[:8]):
         xk = x.copy()
         xk[7 + k] = 5.0
         g, h = g0.copy(), h0.copy()
@@ -212,7 +219,7 @@ def test_scalar_model_adds_the_corrections_of_the_gauss_coefficients() -> None:
 
 def test_bad_consider_settings() -> None:
     with pytest.raises(ConfigError, match="consider_field_degree"):
-        parse_scenario(SCEN.replace("= 2", "= 3", 1))
+        parse_scenario(SCEN.replace("= 2", "= 7", 1))
     with pytest.raises(ConfigError):
         StateLayout(True, 0, 5)
 
@@ -238,7 +245,7 @@ def test_attitude_models_rotate_the_corrections_into_the_body_frame(measurement:
     dy = float(b.env_cache.lookup(np.array([t_s])).decimal_year[0])
     g, h = b.igrf.coefficients(dy)
     g, h = g.copy(), h.copy()
-    for k, lab in enumerate(COEFFICIENT_LABELS):
+    for k, lab in enumerate(COEFFICIENT_LABELS[:8]):
         (g if lab[0] == "g" else h)[int(lab[1]), int(lab[2])] += x[lay.consider][k]
     u = quat_to_matrix(q) @ M.T @ field_itrf_nT(M @ x[lay.r], g, h) + np.array([12.0, 0.0, 0.0])
     want = u if measurement == "vector" else np.array([np.linalg.norm(u)])
@@ -251,6 +258,62 @@ def test_attitude_models_rotate_the_corrections_into_the_body_frame(measurement:
         d[8 + k] = 0.5
         fd = (mdl.predict(x + d, t_s) - mdl.predict(x - d, t_s)) / 1.0
         np.testing.assert_allclose(H[:, 8 + k], fd, rtol=1e-6, atol=1e-9)
+
+
+@pytest.mark.parametrize("degree", [4, 6])
+def test_higher_degree_basis_is_the_general_synthesis(degree: int) -> None:
+    """Above degree 3 the basis is the general synthesis per unit coefficient; its first 15 columns are
+    the closed form's."""
+    r = _points(12)
+    got = unit_coefficient_fields_itrf_nT(r, degree)
+    assert got.shape == (12, n_coefficients(degree), 3)
+    np.testing.assert_allclose(got[:, :15], unit_coefficient_fields_itrf_nT(r, 3), rtol=0,
+                               atol=1e-12 * np.abs(got[:, :15]).max())
+    for k in range(15, n_coefficients(degree)):
+        lab = COEFFICIENT_LABELS[k]
+        g, h = np.zeros((degree + 1, degree + 1)), np.zeros((degree + 1, degree + 1))
+        (g if lab[0] == "g" else h)[int(lab[1]), int(lab[2:])] = 1.0
+        ref = field_itrf_nT(r, g, h, degree)
+        np.testing.assert_allclose(got[:, k], ref, rtol=0, atol=1e-12 * np.abs(ref).max())
+
+
+def test_the_field_rotation_state_rotates_the_degrees_above_the_corrections() -> None:
+    """Derived default: corrections of degrees 1–4 and ψ (µrad); h(x with ψ) = |B| of the filter's
+    coefficients with degrees 5–13 rotated east by ψ (to first order in ψ), ∂h/∂ψ its derivative, and the
+    filter updates them (no consider slice)."""
+    text = SCEN.replace('field_correction = "consider"\nfield_rotation = false\n', "")
+    text = text.replace("consider_field_degree = 2\nconsider_field_sigma_nT = 3.0\n", "")
+    b = build_filter(parse_scenario(text))
+    lay = b.layout
+    assert (lay.n_consider, lay.n_rotation) == (24, 1) and b.filter.consider is None
+    i_psi = lay.consider.stop - 1
+    t_s = 1200.0
+    x = b.x0.copy()
+    M, _ = b.measurement.prepared_field(t_s)
+    dy = float(b.env_cache.lookup(np.array([t_s])).decimal_year[0])
+    g, h = b.igrf.coefficients(dy)
+    m = np.arange(g.shape[1])[None, :]
+    hi = (np.arange(g.shape[0]) >= 5)[:, None]
+
+    def rotated(psi_rad: float) -> float:
+        gr = np.where(hi, g * np.cos(m * psi_rad) - h * np.sin(m * psi_rad), g)
+        hr = np.where(hi, h * np.cos(m * psi_rad) + g * np.sin(m * psi_rad), h)
+        return float(np.linalg.norm(field_itrf_nT(M @ x[lay.r], gr, hr)))
+
+    def model(psi_urad: float) -> float:
+        xr = x.copy()
+        xr[i_psi] = psi_urad
+        return float(b.measurement.predict(xr, t_s)[0])
+
+    # central differences over ±100 µrad: the exact rotation's third-order term is ~(13 ψ)² ≈ 2e-6 of it
+    want = (rotated(100e-6) - rotated(-100e-6)) / 2.0
+    got = (model(100.0) - model(-100.0)) / 2.0
+    assert abs(want) > 1e-3 and got == pytest.approx(want, rel=1e-5)
+    _, H = b.measurement.predict_with_jacobian(x, t_s)
+    d = np.zeros(lay.n)
+    d[i_psi] = 1.0
+    fd = float(b.measurement.predict(x + d, t_s)[0] - b.measurement.predict(x - d, t_s)[0]) / 2.0
+    assert H[0, i_psi] == pytest.approx(fd, rel=1e-6)
 
 
 def test_pipeline_switches_the_consider_block_on_after_start_h(tmp_path: Path) -> None:

@@ -132,8 +132,8 @@ def test_the_batch_hands_the_consider_parameters_over_with_their_correlation(rec
     carries P_xc = S P_cc, still a covariance."""
     b, samples = _samples(recording, 3.2)
     c = b.layout.consider
-    assert b.layout.n_consider == 8
-    sig = np.full(8, 5.0)
+    assert b.layout.n_field == 25  # degrees 1–4 and the rotation
+    sig = np.full(25, 5.0)
     plain = batch_fit(b.process, b.layout, samples, 0.0, b.x0, b.P0)
     cons = batch_fit(b.process, b.layout, samples, 0.0, b.x0, b.P0, consider_sigma_nT=sig,
                      covariance_scale=2.0)

@@ -25,6 +25,8 @@ from hil.geomag.model_error import (
     magnitude_sigma_nT,
     main_field_is_definitive,
     newest_main_field_epoch,
+    rotation_derivative,
+    rotation_sigma_rad,
 )
 from hil.geomag.shc import load_generation
 from hil.physics.constants import IGRF_REFERENCE_RADIUS_M
@@ -103,6 +105,53 @@ def test_magnitude_sigma_matches_a_monte_carlo_of_the_synthesis() -> None:
     assert 0.8 < model / mc < 1.25, (model, mc)
 
 
+def test_component_variance_is_a_third_of_the_lowes_power() -> None:
+    """vector=True: the mean square of one Cartesian component of random coefficients of σ_n over the
+    sphere, through the general synthesis, is (n + 1)(2n + 1) σ_n² (a/r)^{2n+4} / 3 (Lowes–Mauersberger;
+    400 draws × 200 points: the Monte Carlo is good to a few %, held to 10 %)."""
+    s = np.zeros(NMAX + 1)
+    s[4], s[7] = 3.0, 1.0
+    rad = IGRF_REFERENCE_RADIUS_M + 500e3
+    rng = np.random.default_rng(3)
+    pts = rng.standard_normal((200, 3))
+    pts *= rad / np.linalg.norm(pts, axis=1)[:, None]
+    sq = []
+    for _ in range(400):
+        g, h = np.zeros((NMAX + 1, NMAX + 1)), np.zeros((NMAX + 1, NMAX + 1))
+        for n in (4, 7):
+            g[n, : n + 1] = rng.normal(0.0, s[n], n + 1)
+            h[n, 1 : n + 1] = rng.normal(0.0, s[n], n)
+        sq.append(np.mean(field_itrf_nT(pts, g, h) ** 2))
+    model = magnitude_sigma_nT(s, rad, 60.0, vector=True)
+    assert model**2 == pytest.approx(float(np.mean(sq)), rel=0.1)
+    ratio = IGRF_REFERENCE_RADIUS_M / rad
+    want = sum((n + 1) * (2 * n + 1) * s[n] ** 2 * ratio ** (2 * n + 4) / 3.0 for n in (4, 7))
+    assert model**2 == pytest.approx(want, rel=1e-12)
+
+
+def test_attitude_noise_of_the_vector_measurement() -> None:
+    """Small rotations δθ ~ N(0, σ² I₃) of a field vector: per-component variance (2/3)|B|² σ²; |B|² of the
+    dipole averaged over a circular orbit is B₀² (a/r)⁶ (1 + 1.5 sin² i) (through the synthesis)."""
+    from hil.estimation.setup import attitude_sigma_nT
+
+    g, h = np.zeros((2, 2)), np.zeros((2, 2))
+    g[1, 0] = -29000.0
+    rad, inc, sig_deg = 7.0e6, 40.0, 0.05
+    u = np.linspace(0.0, 2.0 * math.pi, 721)[:-1]
+    ci = math.cos(math.radians(inc))
+    si = math.sin(math.radians(inc))
+    r = rad * np.stack([np.cos(u), np.sin(u) * ci, np.sin(u) * si], axis=1)
+    b = field_itrf_nT(r, g, h)
+    rng = np.random.default_rng(8)
+    th = rng.normal(0.0, math.radians(sig_deg), (b.shape[0], 3))
+    err = np.cross(th, b)  # first order: R(δθ) B − B
+    want = math.sqrt(float(np.mean(err**2)))
+    got = attitude_sigma_nT((g, h), rad, inc, sig_deg)
+    assert got == pytest.approx(want, rel=0.05)  # 2160 samples
+    b_sq = float(np.mean(np.sum(b**2, axis=1)))
+    assert got == pytest.approx(math.sqrt(2.0 / 3.0 * b_sq) * math.radians(sig_deg), rel=1e-6)
+
+
 def _scenario(**filter_keys: object) -> object:
     d = tomllib.loads(TABLE2.read_text(encoding="utf-8"))
     d["epoch"] = "2002-06-01T00:00:00Z"
@@ -113,24 +162,60 @@ def _scenario(**filter_keys: object) -> object:
 
 
 def test_the_filter_flies_the_error_model_by_default() -> None:
+    """Derived: corrections to the Gauss coefficients of degrees 1–4, estimated, and the rotation of the
+    degrees above, each with the error model's σ; the |B| error of degrees 5–13 as white noise."""
     sc = _scenario()
     f = sc.filter  # type: ignore[attr-defined]
-    assert f.field_model_error_on and f.n_consider == 8
+    assert f.field_model_error_on and f.n_consider == 25
+    assert f.resolved_field_correction == "estimate" and f.resolved_field_rotation
     b = build_filter(sc)  # type: ignore[arg-type]
+    assert b.filter.consider is None  # estimated: the filter updates them
+    assert b.layout.state_labels[-1] == "field_rotation_urad"
     fe = b.field_error
     assert fe is not None
-    s = coefficient_sigma_nT("IGRF8", float(np.asarray(b.epoch.decimal_year_utc)))
-    np.testing.assert_allclose(fe.consider_sigma_nT, [s[1]] * 3 + [s[2]] * 5, rtol=1e-6)
+    year = float(np.asarray(b.epoch.decimal_year_utc))
+    s = coefficient_sigma_nT("IGRF8", year)
+    g, h = load_generation("IGRF8").coefficients(year)
     a = sc.orbit.semi_major_axis_m  # type: ignore[attr-defined]
-    sample = magnitude_sigma_nT(s, a, 98.3, range(3, NMAX + 1))
-    assert fe.residual_sample_nT == pytest.approx(sample, rel=1e-6) and sample > 5.0
-    # the equivalent white noise of an error correlated over minutes, sampled every 30 s, is larger
     period = 2.0 * math.pi * math.sqrt(a**3 / 3.986004415e14)
-    white = equivalent_white_sigma_nT(s, a, 98.3, range(3, NMAX + 1), period, 30.0)
+    rot_urad = rotation_sigma_rad(g, h, s, 5) * 1e6
+    want = [s[1]] * 3 + [s[2]] * 5 + [s[3]] * 7 + [s[4]] * 9 + [rot_urad]
+    np.testing.assert_allclose(fe.consider_sigma_nT, want, rtol=1e-6)
+    sample = magnitude_sigma_nT(s, a, 98.3, range(5, NMAX + 1))
+    assert fe.residual_sample_nT == pytest.approx(sample, rel=1e-6) and sample > 1.0
+    # the equivalent white noise of an error correlated over minutes, sampled every 30 s, is larger
+    white = equivalent_white_sigma_nT(s, a, 98.3, range(5, NMAX + 1), period, 30.0)
     assert fe.residual_nT == pytest.approx(white, rel=1e-6) and 2.0 * sample < white < 10.0 * sample
     assert fe.inflation_nT2 == pytest.approx(white**2 - sample**2)
     assert b.measurement.sigma_nT == pytest.approx(math.hypot(10.0, fe.residual_nT))
     assert fe.consider_magnitude_nT > 0.0
+
+
+def test_rotation_derivative_and_sigma() -> None:
+    """The derivative is that of the exactly rotated coefficients; a field rotated by ψ about z is the
+    unrotated field, rotated, at the position rotated back (what makes it a node shift of the orbit);
+    for the dipole alone σ_ψ = σ₁ / √(g11² + h11²)."""
+    g, h = load_generation("IGRF8").coefficients(2002.0)
+    psi = 1e-4
+    m = np.arange(g.shape[1])[None, :]
+    gr = g * np.cos(m * psi) - h * np.sin(m * psi)
+    hr = h * np.cos(m * psi) + g * np.sin(m * psi)
+    dg, dh = rotation_derivative(g, h, 1)
+    np.testing.assert_allclose((gr - g) / psi, dg, rtol=0, atol=1e-4 * np.abs(dg).max())
+    np.testing.assert_allclose((hr - h) / psi, dh, rtol=0, atol=1e-4 * np.abs(dh).max())
+    rng = np.random.default_rng(2)
+    r = rng.standard_normal((20, 3))
+    r *= 7.0e6 / np.linalg.norm(r, axis=1)[:, None]
+    c, s_ = math.cos(psi), math.sin(psi)
+    rz = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
+    want = field_itrf_nT(r @ rz, g, h) @ rz.T  # R(ψ) B(R(−ψ) r): rows r @ Rz = (Rzᵀ r)ᵀ
+    np.testing.assert_allclose(field_itrf_nT(r, gr, hr), want, rtol=1e-10)
+    dg3, dh3 = rotation_derivative(g, h, 4)
+    assert not dg3[:4].any() and not dh3[:4].any() and np.array_equal(dg3[4:], dg[4:])
+    sig = np.zeros(NMAX + 1)
+    sig[1] = 5.0
+    assert rotation_sigma_rad(g, h, sig, 1) == pytest.approx(5.0 / math.hypot(g[1, 1], h[1, 1]), rel=1e-12)
+    assert rotation_sigma_rad(g, h, np.zeros(NMAX + 1), 1) == 0.0
 
 
 def test_equivalent_white_noise_is_the_variance_of_a_correlated_mean() -> None:
@@ -160,9 +245,12 @@ def test_explicit_keys_win_and_off_means_none() -> None:
     assert off.field_error is not None and off.field_error.residual_nT == 0.0
     paper = _scenario(tuning="paper").filter  # type: ignore[attr-defined]
     assert not paper.field_model_error_on and paper.n_consider == 0
-    set_ = _scenario(consider_field_degree=1, consider_field_sigma_nT=4.0, field_error_residual_nT=2.0)
+    set_ = _scenario(consider_field_degree=1, consider_field_sigma_nT=4.0, field_error_residual_nT=2.0,
+                     field_rotation=False)
     fe = field_error(set_.filter, 2002.4, 7.0e6, 98.0)  # type: ignore[attr-defined]
     np.testing.assert_array_equal(fe.consider_sigma_nT, [4.0, 4.0, 4.0])
+    assert set_.filter.resolved_field_correction == "estimate"  # type: ignore[attr-defined]
+    assert _scenario(field_correction="consider").filter.resolved_field_correction == "consider"  # type: ignore[attr-defined]
     assert fe.residual_nT == 2.0
     # consider parameters without the error model keep the documented constant σ
     fe2 = field_error(_scenario(field_model_error="off", consider_field_degree=2).filter,  # type: ignore[attr-defined]

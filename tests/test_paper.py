@@ -94,9 +94,9 @@ def _common(sc: Scenario, *, dt_s: float = 30.0, noise: float = 20.0, L: int = 1
     assert sc.truth.field_model == "IGRF10" and f.field_model == "IGRF9"
     assert (sc.spacecraft.cd, sc.spacecraft.area_to_mass_m2_kg, sc.spacecraft.cr) == (2.0, 0.02, 1.0)
     assert sc.sensor.noise_nT == noise and f.measurement_noise_nT == noise
-    # L of the paper's state and noise, plus the 8 consider parameters of the field error model (derived)
+    # L of the paper's state and noise, plus the 25 field corrections of the field error model (derived)
     assert f.dynamics == "E" and f.L == L + f.n_consider
-    assert f.n_consider == (8 if f.field_model_error_on else 0)
+    assert f.n_consider == (25 if f.field_model_error_on else 0)
     assert sc.orbit.eccentricity_value == 0.0
     assert (sc.orbit.raan_deg, sc.orbit.arg_perigee_deg, sc.orbit.true_anomaly_deg) == (0.0, 0.0, 0.0)
     assert f.initial_velocity_error_m_s == (0.0, 0.0, 0.0)
@@ -416,7 +416,8 @@ def test_quick_run_writes_results(tmp_path: Path) -> None:
         assert 0.0 < avg <= mx  # a real run: the mean below the maximum
         assert a["ratio_avg"] == pytest.approx(avg / 0.45) and a["ratio_max"] == pytest.approx(mx / 1.12)
         assert a["sigma_pos_km"]["mean"] > 0.0
-        assert Path(a["runs"][0]["track_file"]).is_file()
+        track = a["runs"][0]["track_file"]  # relative to the work directory: no machine path in results
+        assert not Path(track).is_absolute() and (work / track).is_file()
     assert row["verdict"]["status"] in ("pass", "fail") and "note" in row["verdict"]
     md = (out / "results.md").read_text()
     assert "table2-600km" in md and "Paper regime" in md and "Realistic regime" in md
@@ -429,15 +430,17 @@ def test_quick_run_writes_results(tmp_path: Path) -> None:
 
 
 def test_figures_from_tracks(tmp_path: Path) -> None:
-    """Fig. 2 is drawn from saved tracks (synthetic here), log scale, one PNG."""
+    """Fig. 2 is drawn from saved tracks (synthetic here, named relative to the work directory), log
+    scale, one PNG."""
     res: dict[str, list[dict[str, object]]] = {"rows": [], "fig1_cases": []}
     t = np.linspace(0.0, 48.0, 200)
+    (tmp_path / "tracks").mkdir()
     for inc in (0, 30, 60, 90):
-        f = tmp_path / f"i{inc}.npz"
-        np.savez(f, t_h=t, rss_km=np.exp(-t / 5.0) * 300 + 1.0, sigma_pos_km=np.full_like(t, 0.5),
+        f = f"tracks/i{inc}.npz"
+        np.savez(tmp_path / f, t_h=t, rss_km=np.exp(-t / 5.0) * 300 + 1.0, sigma_pos_km=np.full_like(t, 0.5),
                  rsw_km=np.zeros((t.size, 3)))
         res["rows"].append({"id": f"table3-i{inc}", "regimes": {"paper": {"runs": [{"seed": 1,
-                                                                                   "track_file": str(f)}]}}})
-    made = paper.draw_figures(res, tmp_path)
+                                                                                   "track_file": f}]}}})
+    made = paper.draw_figures(res, tmp_path, work=tmp_path)
     assert [Path(m).name for m in made] == ["fig2_inclinations.png"]
     assert (tmp_path / "fig2_inclinations.png").stat().st_size > 10_000

@@ -77,8 +77,8 @@ def test_table2_example_is_the_spec_example() -> None:
     assert (f.type, f.dynamics, f.field_model, f.estimate_bias) == ("ukf", "E", "IGRF9", "none")
     assert f.initial_position_error_km == (300.0, 300.0, 300.0)
     assert (f.alpha, f.beta, f.kappa) == (1.0, 2.0, "3-L")
-    # 7 states + 4 process-noise inputs, and the 8 degree-1–2 consider parameters of the field error model
-    assert (f.L, f.resolved_kappa, f.n_consider) == (19, -16.0, 8)
+    # 7 states + 4 process-noise inputs, and the field error model's 24 degree-1–4 corrections and rotation
+    assert (f.L, f.resolved_kappa, f.n_consider) == (36, -33.0, 25)
 
 
 def test_magsat_example() -> None:
@@ -205,7 +205,7 @@ def test_gravity_per_case(dynamics: str, degree: int, order: int) -> None:
 def test_replace_rederives_and_revalidates() -> None:
     e = FilterSpec()
     b = dataclasses.replace(e, dynamics="B")
-    assert (b.resolved_gravity_degree, b.resolved_gravity_order, b.L) == (2, 0, 9 + 8)
+    assert (b.resolved_gravity_degree, b.resolved_gravity_order, b.L) == (2, 0, 9 + 25)
     with pytest.raises(ConfigError, match=r"filter\.dynamics = 'F': allowed A, B, C, D, E"):
         dataclasses.replace(e, dynamics="F")
 
@@ -333,7 +333,7 @@ def test_wrong_type(table: str, key: str, value: Any, expect: str) -> None:
         ("sensor", "noise_nT", math.inf, "finite"),
         ("sensor", "seed", -1, "integer in [0, 9223372036854775807]"),
         ("filter", "measurement_noise_nT", 0.0, "must be in (0, 100000]"),
-        ("filter", "kappa", -19.0, "L + kappa must be > 0 (L = 19)"),
+        ("filter", "kappa", -36.0, "L + kappa must be > 0 (L = 36)"),
         ("filter", "gate_nis", 0.0, "must be in (0, inf)"),
         ("filter", "acquisition_underweight", 0.5, "must be in [1, 1e+06]"),
         ("filter", "gravity_degree", 71, "integer in [0, 70]"),
@@ -393,7 +393,7 @@ def test_orbit_shape_errors() -> None:
         ({"dynamics": "B", "gravity_order": 3}, "filter.gravity_order"),
         ({"bstar_bounds": [0.1, 0.01]}, "filter.bstar_bounds"),
         ({"bstar0": 2.0}, "filter.bstar0"),
-        ({"acquisition_kappa": -19.0}, "filter.acquisition_kappa"),
+        ({"acquisition_kappa": -36.0}, "filter.acquisition_kappa"),
     ],
 )
 def test_cross_key_errors(filter_table: dict[str, Any], key: str) -> None:

@@ -11,7 +11,9 @@ from typing import Any
 import numpy as np
 import pytest
 
+from hil import sweep
 from hil.cli import main
+from hil.errors import ConfigError
 from hil.scenario import parse_scenario
 from hil.sweep import REGIME_FIELD, REGIME_YEARS, _resumable, draw_scenarios, summarize
 
@@ -45,6 +47,24 @@ def _run(i: int, regime: str, inc: float, conv: bool, avg: float, bound: float,
          cov: list[float]) -> dict[str, Any]:
     return {"index": i, "regime": regime, "orbit": {"inclination_deg": inc}, "converged": conv,
             "rss_mean_km": avg, "bound_sigma_km": bound, "coverage": cov, "n_lost": 0}
+
+
+def test_vector_draw_is_the_scalar_draw_with_an_attitude() -> None:
+    """--measurement vector: the same orbits, sensors and initial errors, the vector measurement, an
+    attitude knowledge error in its documented range drawn apart, and names of their own."""
+    scal = draw_scenarios(6, 11, "realistic")
+    vec = draw_scenarios(6, 11, "realistic", measurement="vector")
+    lo, hi = sweep.VECTOR_ATTITUDE_NOISE_DEG
+    for a, b in zip(scal, vec, strict=True):
+        assert a["orbit"] == b["orbit"] and a["epoch"] == b["epoch"]
+        assert a["filter"]["initial_position_error_km"] == b["filter"]["initial_position_error_km"]
+        assert (a["sensor"]["noise_nT"], a["sensor"]["seed"]) == (b["sensor"]["noise_nT"], b["sensor"]["seed"])
+        assert a["sensor"]["attitude_noise_deg"] == 0.0 and lo <= b["sensor"]["attitude_noise_deg"] <= hi
+        assert b["filter"]["measurement"] == "vector" and "measurement" not in a["filter"]
+        assert a["name"] != b["name"]
+        assert parse_scenario(b, source="t").filter.resolved_measurement == "vector"
+    with pytest.raises(ConfigError):
+        draw_scenarios(1, 1, "realistic", measurement="gradient")
 
 
 def test_summary_applies_the_done_criteria() -> None:

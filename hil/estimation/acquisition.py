@@ -203,7 +203,7 @@ class ModeController:
         """The consider parameters' σ for the batch (their effect then travels in the handed-over
         covariance), or None: no consider parameters, or ``consider_field_start_h`` defers them."""
         fe = self.bundle.field_error
-        if not self.layout.n_consider or fe is None or self.fs.consider_field_start_h > 0.0:
+        if not self.layout.n_field or fe is None or self.fs.consider_field_start_h > 0.0:
             return None
         return np.asarray(fe.consider_sigma_nT, dtype=np.float64)
 

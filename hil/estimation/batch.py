@@ -239,7 +239,7 @@ def batch_fit(process: Any, layout: Any, samples: Sequence[BatchSample], t0_s: f
     P0[:, pidx] = 0.0
     A_inv = np.linalg.inv(A_best[best])
     P0[np.ix_(pidx, pidx)] = A_inv * covariance_scale
-    nc = int(getattr(layout, "n_consider", 0))
+    nc = int(getattr(layout, "n_field", 0))
     r_at, J_at = r_best[best], J_best[best]
     if consider_sigma_nT is not None and nc and r_at is not None and J_at is not None:
         _consider_covariance(process, layout, samples, t0_s, x0, pidx, r_at, J_at, A_inv,

@@ -966,7 +966,7 @@ def _measurement_inputs(model: FieldMeasurementModel, t_s: float, gradient: bool
     """``(M, A, cb, cg, i_bias, n_bias_obs, i_ext, axis, q, vector)`` for the kernels (A the attitude
     body ← J2000, None without one), or None when the model needs the reference (consider
     parameters, no attitude bound where one is needed)."""
-    if model._consider_degree:
+    if model._corrections:
         return None
     lay = model.layout
     if gradient:
@@ -1025,7 +1025,7 @@ class _CompiledProcess:
         self.j_wbias = lay.w_bias_start
         self.i_ext, self.n_ext = lay.external_start, lay.n_external
         self.j_wext = lay.w_external.start
-        self.i_cons, self.n_cons = lay.consider_start, lay.n_consider
+        self.i_cons, self.n_cons = lay.consider_start, lay.n_field
         self.rsw = proc.sigma_acc_rsw_m_s2 is not None
         self.rsw_var = (np.square(np.array(proc.sigma_acc_rsw_m_s2, dtype=np.float64)) if self.rsw
                         else np.zeros(3))

@@ -32,12 +32,13 @@ Attitude binding: the attitude changes per sample, the model object does not.
 ``model.for_sample(q_body_from_j2000)`` returns a shallow copy bound to that attitude (sharing the
 caches) to pass as ``filter.update(y, t, model=bound)``; the scalar model returns itself.
 
-Consider parameters (:mod:`hil.estimation.state_layout`): with corrections c (K,) nT to the filter field's
-degree-1(–2) Gauss coefficients in the state, every model uses ``B_IGRF(M r) + Σ_k c_k B_k(M r)`` for the
-field, ``B_k`` the field of a unit coefficient
+Field-model corrections (:mod:`hil.estimation.state_layout`): with corrections c (K,) nT to the filter
+field's Gauss coefficients of degrees 1..D in the state, every model uses ``B_IGRF(M r) + Σ_k c_k B_k(M r)``
+for the field, ``B_k`` the field of a unit coefficient
 (:func:`hil.geomag.low_degree.unit_coefficient_fields_itrf_nT`): ``∂u/∂c_k = C B_k`` (vector),
-``û · C B_k`` (scalar).  The filter never updates c (zero gain); it only carries its covariance with the
-orbit.
+``û · C B_k`` (scalar).  The field rotation ψ (µrad) is one more such term, ``B_k`` the field of the
+rotation derivative of the degrees above D (:func:`hil.geomag.model_error.rotation_derivative`, per µrad).
+Estimated or considered (zero gain) is the filter's choice (``filter.consider``), not the model's.
 
 Ring current (:mod:`hil.geomag.external`, ``estimate_external_field``): with the state e (nT) every
 model adds ``e · E(M r)`` to the field, E the field of a unit external axial dipole plus its induced
@@ -51,6 +52,7 @@ of a vector with isotropic per-axis noise σ has, to first order, noise σ as we
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 from numba import njit
@@ -64,6 +66,7 @@ from hil.geomag.igrf import (
     IGRFModel,
     field_at_point,
     field_gradient_at_point,
+    field_itrf_nT,
     prepare_field,
     prepare_synthesis,
 )
@@ -210,7 +213,8 @@ class FieldMeasurementModel:
     def __init__(self, igrf: IGRFModel, env: Environment | EnvironmentCache, layout: StateLayout,
                  sigma_nT: float, epoch: Time | None = None,
                  q_body_from_j2000: ArrayLike | None = None, external_axis_itrf: ArrayLike | None = None,
-                 external_induction: float = DEFAULT_INDUCTION_RATIO) -> None:
+                 external_induction: float = DEFAULT_INDUCTION_RATIO,
+                 rotation_coefficients: tuple[ArrayLike, ArrayLike] | None = None) -> None:
         if not (sigma_nT > 0.0 and math.isfinite(sigma_nT)):
             raise ConfigError(f"measurement noise must be positive, got {sigma_nT!r}",
                               key="filter.measurement_noise_nT")
@@ -229,7 +233,7 @@ class FieldMeasurementModel:
         if self._uses_bias and layout.n_bias == 0:
             raise ConfigError(f"{type(self).__name__} needs bias states (estimate_bias = x or xyz)",
                               key="filter.estimate_bias")
-        self._consider_degree = {0: 0, 3: 1, 8: 2}[layout.n_consider]
+        self._consider_degree = math.isqrt(layout.n_consider + 1) - 1  # n = D (D + 2)
         self._ext_axis: FloatArray | None = None
         self._ext_q = float(external_induction)
         if layout.n_external:
@@ -241,6 +245,14 @@ class FieldMeasurementModel:
             if not (0.0 <= self._ext_q <= 2.0):
                 raise ConfigError(f"induction ratio must be in [0, 2], got {external_induction!r}",
                                   key="filter.external_field_induction")
+        self._rot: tuple[FloatArray, FloatArray] | None = None
+        if layout.n_rotation:
+            if rotation_coefficients is None:
+                raise ConfigError("measurement model: the layout has a field rotation state but no "
+                                  "rotation_coefficients", key="filter.field_rotation")
+            self._rot = (np.ascontiguousarray(rotation_coefficients[0], dtype=np.float64),
+                         np.ascontiguousarray(rotation_coefficients[1], dtype=np.float64))
+        self._corrections = bool(self._consider_degree or self._rot is not None)
 
     # ----------------------------------------------------------------- attitude
     @staticmethod
@@ -303,6 +315,19 @@ class FieldMeasurementModel:
             b3[:, : self.layout.n_bias] = x[:, self.layout.bias]
         return b3
 
+    def correction_basis_itrf_nT(self, r_itrf: FloatArray) -> FloatArray:
+        """The field (nT, ITRF) of a unit of each field-model correction at ITRF positions ``r_itrf``
+        (3,) or (N, 3) m: the unit Gauss coefficients (:mod:`hil.geomag.low_degree`), then the field
+        rotation's 1 µrad (:func:`hil.geomag.model_error.rotation_derivative` of the degrees above
+        them); (K, 3) or (N, K, 3)."""
+        parts = []
+        if self._consider_degree:
+            parts.append(unit_coefficient_fields_itrf_nT(r_itrf, self._consider_degree))
+        if self._rot is not None:
+            b = field_itrf_nT(r_itrf, self._rot[0], self._rot[1], self.igrf.nmax)
+            parts.append(b[..., None, :])
+        return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=-2)
+
     # ----------------------------------------------------------------- contract
     def measurement_noise_cov(self, t_s: float) -> FloatArray:
         """``R = σ² I_m`` (m, m), nT²."""
@@ -318,11 +343,11 @@ class FieldMeasurementModel:
         M, cb = self.prepared_field(t_s)
         C = self._c_matrix(M)
         r = np.ascontiguousarray(x2[:, self.layout.r])
-        if self._consider_degree or self._ext_axis is not None:
+        if self._corrections or self._ext_axis is not None:
             u = _predict_batch(r, M, C, self._bias3(x2), cb, self.igrf.nmax, True)  # u = C B + b (N, 3)
             r_itrf = r @ M.T
-            if self._consider_degree:
-                basis = unit_coefficient_fields_itrf_nT(r_itrf, self._consider_degree)  # (N, K, 3) ITRF
+            if self._corrections:
+                basis = self.correction_basis_itrf_nT(r_itrf)  # (N, K, 3) ITRF
                 u = u + np.einsum("nk,nki->ni", x2[:, self.layout.consider], basis) @ C.T
             if self._ext_axis is not None:
                 e = ring_current_basis_itrf(r_itrf, self._ext_axis, self._ext_q)  # (N, 3) ITRF per nT
@@ -350,11 +375,11 @@ class FieldMeasurementModel:
         b3 = self._bias3(xa.reshape(1, -1))[0]
         u = C @ b_itrf + b3
         dudr = C @ G @ M
-        if self._consider_degree:  # u = C (B + Σ c_k B_k) + b; ∂u/∂r gains C (Σ c_k ∂B_k/∂r) M
-            basis_c = unit_coefficient_fields_itrf_nT(r_itrf, self._consider_degree) @ C.T  # (K, 3): C B_k
+        if self._corrections:  # u = C (B + Σ c_k B_k) + b; ∂u/∂r gains C (Σ c_k ∂B_k/∂r) M
+            basis_c = self.correction_basis_itrf_nT(r_itrf) @ C.T  # (K, 3): C B_k
             c = xa[lay.consider]
             u = u + c @ basis_c
-            dudr = dudr + C @ _consider_gradient(r_itrf, c, self._consider_degree) @ M
+            dudr = dudr + C @ _consider_gradient(r_itrf, c, self.correction_basis_itrf_nT) @ M
         if self._ext_axis is not None:  # u gains e C E; ∂u/∂r gains e C (∂E/∂r) M
             qe = float(xa[lay.external][0])
             e_c = C @ ring_current_basis_itrf(r_itrf, self._ext_axis, self._ext_q)
@@ -366,7 +391,7 @@ class FieldMeasurementModel:
             H[:, lay.r] = dudr
             if nb:
                 H[:nb, lay.bias] = np.eye(nb)
-            if self._consider_degree:
+            if self._corrections:
                 H[:, lay.consider] = basis_c.T
             if self._ext_axis is not None:
                 H[:, lay.external] = e_c.reshape(3, 1)
@@ -376,25 +401,27 @@ class FieldMeasurementModel:
         H[0, lay.r] = uh @ dudr
         if self._uses_bias:
             H[0, lay.bias] = uh[:nb]
-        if self._consider_degree:
+        if self._corrections:
             H[0, lay.consider] = basis_c @ uh
         if self._ext_axis is not None:
             H[0, lay.external] = float(uh @ e_c)
         return np.array([norm]), H
 
 
-def _consider_gradient(r_itrf: FloatArray, c: FloatArray, degree: int, step_m: float = 1.0) -> FloatArray:
-    """∂(Σ c_k B_k)/∂r_ITRF (3, 3), nT/m, by central differences of the closed-form basis over ±1 m.
+def _consider_gradient(r_itrf: FloatArray, c: FloatArray, basis: Callable[[FloatArray], FloatArray],
+                       step_m: float = 1.0) -> FloatArray:
+    """∂(Σ c_k B_k)/∂r_ITRF (3, 3), nT/m, by central differences of ``basis`` (the model's
+    :meth:`FieldMeasurementModel.correction_basis_itrf_nT`) over ±1 m.
 
-    The basis is a low-degree polynomial ratio (scale ~ r ≈ 7e6 m), so a 1 m step has truncation error
-    ~(1/7e6)² relative and round-off ~1e-16 · |ΔB| / 1 m: both far below anything a c of a few nT can
-    matter for (|Σ c_k ∂B_k/∂r| ≈ 3 |c| / r ≈ 1e-6 nT/m)."""
+    The basis fields vary on the scale r / n ≈ 5e5 m even at degree 13, so a 1 m step has truncation
+    error ~(n/7e6)² relative and round-off ~1e-16 · |ΔB| / 1 m: both far below anything a correction of
+    a few nT can matter for (|Σ c_k ∂B_k/∂r| ≈ (n + 2) |c| / r ≈ 1e-6 nT/m)."""
     out = np.empty((3, 3))
     for j in range(3):
         d = np.zeros(3)
         d[j] = step_m
-        bp = c @ unit_coefficient_fields_itrf_nT(r_itrf + d, degree)
-        bm = c @ unit_coefficient_fields_itrf_nT(r_itrf - d, degree)
+        bp = c @ basis(r_itrf + d)
+        bm = c @ basis(r_itrf - d)
         out[:, j] = (bp - bm) / (2.0 * step_m)
     return out
 

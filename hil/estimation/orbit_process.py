@@ -824,7 +824,7 @@ class OrbitProcessModel:
         if lay.n_external:  # ring current: e₁ = φ e₀ + √(1 − φ²) w_ext (exact Gauss–Markov step)
             phi, gam = self.external_transition(t0_s, t1_s)
             out[:, lay.external] = phi * xa[:, lay.external] + gam * wa[:, lay.w_external]
-        if lay.n_consider:  # consider parameters are constants: carried through unchanged
+        if lay.n_field:  # field corrections are constants: carried through unchanged
             out[:, lay.consider] = xa[:, lay.consider]
         return out[0] if single else out
 

@@ -70,14 +70,17 @@ from hil.estimation.state_layout import StateLayout
 from hil.estimation.ukf import FilterState, UnscentedKalmanFilter
 from hil.geomag.external import dipole_axis_itrf
 from hil.geomag.igrf import IGRFModel
+from hil.geomag.model_error import rotation_derivative
 from hil.geomag.shc import load_generation
+from hil.physics.constants import IGRF_REFERENCE_RADIUS_M
 from hil.physics.forces import Environment, ForceModel, paper_case
 from hil.physics.orbits import kepler_to_cartesian
 from hil.physics.time import IERSEOP, PAPER_EOP_2000, ConstantEOP, Time, Timescale
 from hil.scenario import FilterSpec, Scenario
 
-__all__ = ["CONSIDER_FALLBACK_SIGMA_NT", "CONSIDER_OFF_SIGMA_NT", "FieldError", "FilterBundle", "bstar_clamp",
-           "build_filter", "consider_initial_sigma_nT", "field_error", "filter_timescale"]
+__all__ = ["CONSIDER_FALLBACK_SIGMA_NT", "CONSIDER_OFF_SIGMA_NT", "FieldError", "FilterBundle",
+           "attitude_sigma_nT", "bstar_clamp", "build_filter", "consider_initial_sigma_nT", "field_error",
+           "filter_timescale"]
 
 FloatArray = NDArray[np.float64]
 
@@ -126,6 +129,7 @@ def field_error(f: FilterSpec, decimal_year: float, radius_m: float, inclination
         coefficient_sigma_nT,
         equivalent_white_sigma_nT,
         magnitude_sigma_nT,
+        rotation_sigma_rad,
     )
 
     deg = f.resolved_consider_degree
@@ -142,12 +146,31 @@ def field_error(f: FilterSpec, decimal_year: float, radius_m: float, inclination
     if f.field_error_residual_nT is not None:
         resid = sample = float(f.field_error_residual_nT)
     elif on:
-        sample = magnitude_sigma_nT(s, radius_m, inclination_deg, rest)
-        resid = equivalent_white_sigma_nT(s, radius_m, inclination_deg, rest, period_s, sample_interval_s)
+        vec = f.resolved_measurement == "vector"
+        sample = magnitude_sigma_nT(s, radius_m, inclination_deg, rest, vector=vec)
+        resid = equivalent_white_sigma_nT(s, radius_m, inclination_deg, rest, period_s, sample_interval_s,
+                                          vector=vec)
     else:
         resid = sample = 0.0
     low = magnitude_sigma_nT(per_degree, radius_m, inclination_deg, range(1, deg + 1)) if deg else 0.0
+    if f.resolved_field_rotation:  # σ of the field rotation the degrees above ``deg`` hold, µrad
+        g, h = load_generation(f.field_model).coefficients(decimal_year)
+        s_rot = rotation_sigma_rad(g, h, s if on else np.full(NMAX + 1, CONSIDER_FALLBACK_SIGMA_NT), deg + 1)
+        consider = np.append(consider, max(s_rot * 1e6, CONSIDER_OFF_SIGMA_NT))
     return FieldError(consider, resid, sample, low)
+
+
+def attitude_sigma_nT(gh: tuple[FloatArray, FloatArray], radius_m: float, inclination_deg: float,
+                      attitude_noise_deg: float) -> float:
+    """1σ per component of the vector measurement's error from an attitude knowledge error of
+    ``attitude_noise_deg`` (1σ per axis), nT: a rotation δθ ~ N(0, σ² I₃) moves B by δθ × B, of variance
+    (2/3) |B|² σ² per component, with |B|² the dipole's mean over a circular orbit of ``radius_m`` and
+    ``inclination_deg``, B₀² (a/r)⁶ (1 + 1.5 sin² i) (B₀ from the filter model's degree 1, ``gh``)."""
+    g, h = gh
+    b0_sq = float(g[1, 0] ** 2 + g[1, 1] ** 2 + h[1, 1] ** 2)
+    ratio = IGRF_REFERENCE_RADIUS_M / float(radius_m)
+    b_sq = b0_sq * ratio**6 * (1.0 + 1.5 * math.sin(math.radians(inclination_deg)) ** 2)
+    return math.sqrt(2.0 / 3.0 * b_sq) * math.radians(float(attitude_noise_deg))
 
 
 def consider_initial_sigma_nT(f: FilterSpec, fe: FieldError) -> FloatArray:
@@ -255,7 +278,7 @@ def build_filter(scenario: Scenario, *, field_nmax: int | None = None,
     if force.fixed_bstar_m2_kg is not None:
         force = replace(force, fixed_bstar_m2_kg=f.case_a_bstar_m2_kg)
     layout = StateLayout.for_filter(f.dynamics, f.estimate_bias, f.resolved_consider_degree,
-                                    f.estimate_external_field)
+                                    f.estimate_external_field, f.resolved_field_rotation)
     process = OrbitProcessModel(force, cache, layout, step_s=f.integrator_step_s,
                                 sigma_acc_m_s2=f.process_noise_acc_m_s2,
                                 sigma_acc_rsw_m_s2=f.process_noise_acc_rsw_m_s2,
@@ -276,8 +299,16 @@ def build_filter(scenario: Scenario, *, field_nmax: int | None = None,
     fe = field_error(f, year, o.semi_major_axis_m, float(o.inclination_deg), period,
                      float(scenario.sample_interval_s))
     sigma_meas = math.hypot(f.measurement_noise_nT, fe.residual_nT)
+    if kind == "vector":  # the attitude knowledge error turns the field by δθ: |B| δθ across it
+        sigma_meas = math.hypot(sigma_meas, attitude_sigma_nT(igrf.coefficients(year), o.semi_major_axis_m,
+                                                              float(o.inclination_deg),
+                                                              scenario.sensor.attitude_noise_deg))
+    rot = None
+    if layout.n_rotation:  # the rotation of the degrees above the coefficient corrections, per µrad
+        dg, dh = rotation_derivative(*igrf.coefficients(year), n_min=f.resolved_consider_degree + 1)
+        rot = (dg * 1e-6, dh * 1e-6)
     measurement = meas_cls(igrf, cache, layout, sigma_meas, epoch=epoch, external_axis_itrf=axis,
-                           external_induction=f.external_field_induction)
+                           external_induction=f.external_field_induction, rotation_coefficients=rot)
     r0, v0 = kepler_to_cartesian(o.semi_major_axis_m, o.eccentricity_value, math.radians(o.inclination_deg),
                                  math.radians(o.raan_deg), math.radians(o.arg_perigee_deg),
                                  math.radians(o.true_anomaly_deg), force.gravity.gm_m3_s2)
@@ -307,7 +338,7 @@ def build_filter(scenario: Scenario, *, field_nmax: int | None = None,
     else:
         ekf_cls = CompiledEKF if compiled else ExtendedKalmanFilter
         filt = ekf_cls(process, measurement, state, gate=gate, state_constraint=constraint)
-    if layout.n_consider:
+    if layout.n_field and f.resolved_field_correction == "consider":
         filt.consider = layout.consider
     if f.step_window:
         filt.step_detector = StepDetector(StepConfig(

@@ -7,13 +7,14 @@ State (paper eqs. 1–3, Table 1; bias states of §III.C)::
           B*     m²/kg,  inverse ballistic coefficient C_D·A/m        (Cases D, E only)
           b (n_bias) nT, magnetometer bias, BODY frame: n_bias = 1 → b_x, 3 → (b_x, b_y, b_z)
           e (n_external) nT, ring-current amplitude q (external axial dipole, hil.geomag.external)
-          c (n_consider) nT, consider parameters: corrections to the filter field's Gauss coefficients
-                         of degree 1 (g10 g11 h11) or 1–2 (+ g20 g21 h21 g22 h22); never updated ]
+          c (n_consider) nT, corrections to the filter field's Gauss coefficients of degrees 1..D,
+                         D (D + 2) of them: g10 g11 h11, then g20 g21 h21 g22 h22, …
+          ψ (n_rotation) µrad, the rotation about the ITRF z axis of the field's degrees above D ]
 
-The consider parameters (``filter.consider_field_degree``) are constant (no process noise) and carried
-only so that their covariance with the orbit is tracked: the filter's gain for them is zero (a Schmidt
-"consider" filter), so they make the covariance honest about the field-model error without trying to
-estimate it (estimating them from a scalar field is what an earlier prototype saw diverge).
+The field-model corrections c and ψ (``filter.consider_field_degree``, ``filter.field_rotation``;
+``consider`` is their slice) are constant (no process noise).  The filter either estimates them
+(``field_correction = "estimate"``) or only carries their covariance with the orbit, with zero gain (a
+Schmidt "consider" filter, ``"consider"``).
 
 Process noise (the augmented part of the UKF's sigma points, the ``w`` of the EKF's Γ)::
 
@@ -23,7 +24,8 @@ Process noise (the augmented part of the UKF's sigma points, the ``w`` of the EK
           w_ext (n_external) nT,        ring-current innovation, first-order Gauss–Markov:
                                         e₁ = φ e₀ + √(1 − φ²) w_ext, φ = exp(−Δt/τ), var w_ext = σ_e² ]
 
-so ``n = 6 + [B*] + n_bias + n_external + n_consider``, ``q = 3 + [B*] + n_bias + n_external`` and the
+so ``n = 6 + [B*] + n_bias + n_external + n_consider + n_rotation``,
+``q = 3 + [B*] + n_bias + n_external`` and the
 paper's augmented dimension ``L = n + q``: 9 (Cases A–C), 11 (D–E), 13 (E with one bias); E with three
 biases gives 17.
 
@@ -41,8 +43,13 @@ from hil.errors import ConfigError
 __all__ = ["StateLayout"]
 
 _AXES = ("x", "y", "z")
-#: Consider-parameter names (hil.geomag.low_degree.COEFFICIENT_LABELS, kept literal here: no import cycle).
-_CONSIDER = ("g10", "g11", "h11", "g20", "g21", "h21", "g22", "h22")
+#: Highest degree of the Gauss-coefficient corrections (hil.geomag.low_degree.MAX_DEGREE).
+_MAX_CORRECTION_DEGREE = 6
+#: Their names, in order (hil.geomag.low_degree.coefficient_labels).
+_CONSIDER = tuple(f"{c}{n}{m}" for n in range(1, _MAX_CORRECTION_DEGREE + 1)
+                  for m in range(n + 1) for c in (("g",) if m == 0 else ("g", "h")))
+#: Number of corrections of degrees 1..D, by D.
+_N_BY_DEGREE = {d: d * (d + 2) for d in range(_MAX_CORRECTION_DEGREE + 1)}
 
 
 @dataclass(frozen=True, slots=True)
@@ -50,7 +57,8 @@ class StateLayout:
     """Index map of the state ``x`` ``(n,)`` and the process noise ``w`` ``(q,)`` (module docstring).
 
     Parameters: ``has_bstar`` — B* is a state (Cases D, E); ``n_bias`` — 0, 1 (body x axis) or 3 (xyz);
-    ``n_consider`` — 0, 3 (degree-1) or 8 (degree 1–2 Gauss-coefficient consider parameters).
+    ``n_consider`` — 0 or D (D + 2) (Gauss-coefficient corrections of degrees 1..D); ``n_rotation`` —
+    0 or 1 (the field rotation ψ about the ITRF z axis, µrad, after them).
     Slices are plain ``slice`` objects (use ``x[..., lay.r]`` on ``(n,)`` and ``(N, n)`` alike);
     ``bstar``/``w_bstar`` are integer indices or ``None`` when B* is not estimated.
     """
@@ -59,13 +67,18 @@ class StateLayout:
     n_bias: int = 0
     n_consider: int = 0
     n_external: int = 0
+    n_rotation: int = 0
 
     def __post_init__(self) -> None:
         if self.n_bias not in (0, 1, 3):
             raise ConfigError(f"n_bias must be 0, 1 or 3, got {self.n_bias!r}", key="filter.estimate_bias")
-        if self.n_consider not in (0, 3, 8):
-            raise ConfigError(f"n_consider must be 0, 3 or 8, got {self.n_consider!r}",
+        if self.n_consider not in _N_BY_DEGREE.values():
+            raise ConfigError(f"n_consider must be D (D + 2) for a degree D ≤ {_MAX_CORRECTION_DEGREE}, "
+                              f"got {self.n_consider!r}",
                               key="filter.consider_field_degree")
+        if self.n_rotation not in (0, 1):
+            raise ConfigError(f"n_rotation must be 0 or 1, got {self.n_rotation!r}",
+                              key="filter.field_rotation")
         if self.n_external not in (0, 1):
             raise ConfigError(f"n_external must be 0 or 1, got {self.n_external!r}",
                               key="filter.estimate_external_field")
@@ -119,13 +132,19 @@ class StateLayout:
 
     @property
     def consider(self) -> slice:
-        """Consider parameters, nT (empty slice when ``n_consider`` = 0)."""
-        return slice(self.consider_start, self.consider_start + self.n_consider)
+        """The field-model corrections: the Gauss-coefficient corrections (nT) and, with ``n_rotation``,
+        the field rotation ψ (µrad) after them (empty slice when there are none)."""
+        return slice(self.consider_start, self.consider_start + self.n_consider + self.n_rotation)
+
+    @property
+    def n_field(self) -> int:
+        """Number of field-model corrections: ``n_consider + n_rotation``."""
+        return self.n_consider + self.n_rotation
 
     @property
     def n(self) -> int:
         """State dimension n (consider parameters included)."""
-        return 6 + int(self.has_bstar) + self.n_bias + self.n_external + self.n_consider
+        return 6 + int(self.has_bstar) + self.n_bias + self.n_external + self.n_consider + self.n_rotation
 
     # ------------------------------------------------------------------ noise
     @property
@@ -174,6 +193,7 @@ class StateLayout:
         labels += [f"bias_{a}_nT" for a in _AXES[: self.n_bias]]
         labels += ["ring_current_q_nT"] * self.n_external
         labels += [f"consider_d{c}_nT" for c in _CONSIDER[: self.n_consider]]
+        labels += ["field_rotation_urad"] * self.n_rotation
         return tuple(labels)
 
     @property
@@ -188,16 +208,18 @@ class StateLayout:
 
     @classmethod
     def for_filter(cls, dynamics: str, estimate_bias: str, consider_field_degree: int = 0,
-                   estimate_external_field: bool = False) -> StateLayout:
+                   estimate_external_field: bool = False, field_rotation: bool = False) -> StateLayout:
         """The layout of a scenario's ``[filter]``: B* for Cases D, E; ``estimate_bias`` none | x | xyz;
-        ``consider_field_degree`` 0 (none), 1 (3 parameters) or 2 (8); the ring-current state."""
+        ``consider_field_degree`` 0 (none) or D (D (D + 2) parameters); the field rotation; the ring
+        current."""
         nb = {"none": 0, "x": 1, "xyz": 3}.get(estimate_bias)
         if nb is None:
             raise ConfigError(f"estimate_bias = {estimate_bias!r}: allowed none, x, xyz",
                               key="filter.estimate_bias")
-        nc = {0: 0, 1: 3, 2: 8}.get(int(consider_field_degree))
+        nc = _N_BY_DEGREE.get(int(consider_field_degree))
         if nc is None:
-            raise ConfigError(f"consider_field_degree = {consider_field_degree!r}: allowed 0, 1, 2",
+            raise ConfigError(f"consider_field_degree = {consider_field_degree!r}: allowed 0 to "
+                              f"{_MAX_CORRECTION_DEGREE}",
                               key="filter.consider_field_degree")
         return cls(has_bstar=dynamics.upper() in ("D", "E"), n_bias=nb, n_consider=nc,
-                   n_external=int(bool(estimate_external_field)))
+                   n_external=int(bool(estimate_external_field)), n_rotation=int(bool(field_rotation)))

@@ -31,9 +31,10 @@ initial error and ``measurement_noise_nT``.  Every tuning key it leaves out is f
   handed over to the UKF; the **lock monitor** on (:mod:`hil.estimation.lock`); the innovation gate
   (NIS 25) armed only while tracking.
 * **The field model's error** (``field_model_error``, :attr:`~hil.scenario.FilterSpec.field_model_error_on`):
-  consider parameters on degrees 1–2 and the other degrees' equivalent white noise, sized by the field
-  model's error model at the epoch (:mod:`hil.geomag.model_error`; built by
-  :func:`hil.estimation.setup.field_error`, docs/field-model-error.md).
+  estimated corrections to the Gauss coefficients of degrees 1–4, a state for the rotation of the
+  degrees above and their equivalent white noise, sized by the field model's error model at the epoch
+  (:mod:`hil.geomag.model_error`; built by :func:`hil.estimation.setup.field_error`,
+  docs/field-model-error.md).
 
 ``"paper"`` — the literal tuning of the paper (§III): P₀ 30 km / 30 m/s / 0.001, B*₀ 0.04, isotropic
 σ_w = 1e-5 m/s², κ = 3 − L, the gate at NIS 25 always, no acquisition mode (``acquisition = true``

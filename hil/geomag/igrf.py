@@ -77,6 +77,8 @@ __all__ = [
     "prepare_field",
     "field_at_point",
     "field_gradient_at_point",
+    "solid_harmonics",
+    "contract",
     "IGRFModel",
 ]
 
@@ -197,7 +199,7 @@ def prepare_synthesis(g, h, nmax):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _solid_harmonics(x_m, y_m, z_m, ndeg, work):  # pragma: no cover - compiled
+def solid_harmonics(x_m, y_m, z_m, ndeg, work):  # pragma: no cover - compiled
     """V_nm, W_nm (unnormalised, dimensionless) to degree ``ndeg`` into work[0], work[1]."""
     X = x_m / _A_M
     Y = y_m / _A_M
@@ -226,7 +228,8 @@ def _solid_harmonics(x_m, y_m, z_m, ndeg, work):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _contract(coef, work, ndeg):  # pragma: no cover - compiled
+def contract(coef, work, ndeg):  # pragma: no cover - compiled
+    """Σ_nm coef[0, n, m] V_nm + coef[1, n, m] W_nm to degree ``ndeg`` (``work``: :func:`solid_harmonics`)."""
     V = work[0]
     W = work[1]
     acc = 0.0
@@ -242,9 +245,9 @@ def field_at_point(x_m, y_m, z_m, cb, nmax, work, b_out):  # pragma: no cover - 
 
     ``work`` is a caller-owned (2, ≥nmax+2, ≥nmax+2) float64 buffer.
     """
-    _solid_harmonics(x_m, y_m, z_m, nmax + 1, work)
+    solid_harmonics(x_m, y_m, z_m, nmax + 1, work)
     for i in range(3):
-        b_out[i] = _contract(cb[i], work, nmax + 1)
+        b_out[i] = contract(cb[i], work, nmax + 1)
 
 
 @njit(cache=True)
@@ -254,7 +257,7 @@ def field_gradient_at_point(x_m, y_m, z_m, cb, cg, nmax, work, b_out, grad_out):
     ``work`` is a caller-owned (2, ≥nmax+3, ≥nmax+3) float64 buffer; ``cb``, ``cg`` from
     :func:`prepare_synthesis`.  ``grad_out`` is symmetric (curl-free field).
     """
-    _solid_harmonics(x_m, y_m, z_m, nmax + 2, work)
+    solid_harmonics(x_m, y_m, z_m, nmax + 2, work)
     V = work[0]
     W = work[1]
     bx = by = bz = 0.0

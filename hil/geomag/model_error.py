@@ -50,7 +50,8 @@ from hil.physics.constants import IGRF_REFERENCE_RADIUS_M
 
 __all__ = ["POPULATION", "REFERENCE_GENERATION", "RELEASE_YEAR", "coefficient_sigma_nT", "correlation_time_s",
            "degree_error_table", "equivalent_white_sigma_nT", "magnitude_sigma_nT",
-           "magnitude_variance_by_degree_nT2", "main_field_is_definitive", "newest_main_field_epoch"]
+           "magnitude_variance_by_degree_nT2", "main_field_is_definitive", "newest_main_field_epoch",
+           "rotation_derivative", "rotation_sigma_rad"]
 
 FloatArray = NDArray[np.float64]
 
@@ -168,10 +169,17 @@ def coefficient_sigma_nT(model: str, decimal_year: float) -> FloatArray:
 
 
 def magnitude_variance_by_degree_nT2(sigma_by_degree_nT: FloatArray, radius_m: float,
-                                     inclination_deg: float) -> FloatArray:
+                                     inclination_deg: float, vector: bool = False) -> FloatArray:
     """Variance of the error of |B| contributed by each degree n (index n), nT², at ``radius_m`` on a
-    circular orbit of ``inclination_deg`` (to the dipole axis), mean over the orbit (module docstring)."""
+    circular orbit of ``inclination_deg`` (to the dipole axis), mean over the orbit (module docstring).
+    ``vector``: that of one Cartesian component instead (a third of the radial plus horizontal parts)."""
     s = np.asarray(sigma_by_degree_nT, dtype=np.float64)
+    if vector:
+        ratio = IGRF_REFERENCE_RADIUS_M / float(radius_m)
+        n = np.arange(s.size, dtype=np.float64)
+        var = s**2 * ratio ** (2.0 * n + 4.0) * ((n + 1.0) ** 2 + n * (n + 1.0)) / 3.0
+        var[0] = 0.0
+        return np.asarray(var, dtype=np.float64)
     # dipole inclination along the orbit: cos θ_m = sin i sin u; sin² I = 4 cos²θ / (1 + 3 cos²θ)
     u = np.linspace(0.0, 2.0 * math.pi, 361)[:-1]
     c2 = (math.sin(math.radians(inclination_deg)) * np.sin(u)) ** 2
@@ -184,11 +192,11 @@ def magnitude_variance_by_degree_nT2(sigma_by_degree_nT: FloatArray, radius_m: f
 
 
 def magnitude_sigma_nT(sigma_by_degree_nT: FloatArray, radius_m: float, inclination_deg: float,
-                       degrees: range | None = None) -> float:
+                       degrees: range | None = None, vector: bool = False) -> float:
     """1σ of the error of |B| at ``radius_m`` on a circular orbit of ``inclination_deg`` (to the dipole
     axis) from independent coefficient errors ``sigma_by_degree_nT`` (index = degree) over ``degrees``
-    (default 1…NMAX), nT, RMS over the orbit (module docstring)."""
-    var = magnitude_variance_by_degree_nT2(sigma_by_degree_nT, radius_m, inclination_deg)
+    (default 1…NMAX), nT, RMS over the orbit (module docstring); ``vector``: of one field component."""
+    var = magnitude_variance_by_degree_nT2(sigma_by_degree_nT, radius_m, inclination_deg, vector)
     degs = [n for n in (range(1, var.size) if degrees is None else degrees) if 1 <= n < var.size]
     return math.sqrt(float(np.sum(var[degs]))) if degs else 0.0
 
@@ -202,15 +210,44 @@ def correlation_time_s(degree: int | FloatArray, period_s: float) -> FloatArray:
 
 
 def equivalent_white_sigma_nT(sigma_by_degree_nT: FloatArray, radius_m: float, inclination_deg: float,
-                              degrees: range, period_s: float, sample_interval_s: float) -> float:
+                              degrees: range, period_s: float, sample_interval_s: float,
+                              vector: bool = False) -> float:
     """1σ of a *white* measurement noise that carries the along-track correlated |B| error of
     ``degrees`` as a filter sees it, nT: per degree the variance times (1 + ρ)/(1 − ρ), ρ = exp(−Δt/τ_n)
     the correlation of consecutive samples (τ_n :func:`correlation_time_s`, Δt the sample interval).
     That factor is the variance of an average of correlated samples relative to independent ones: a
-    filter that took the error as white would count each correlation time's samples as independent."""
-    var = magnitude_variance_by_degree_nT2(sigma_by_degree_nT, radius_m, inclination_deg)
+    filter that took the error as white would count each correlation time's samples as independent.
+    ``vector``: of one field component."""
+    var = magnitude_variance_by_degree_nT2(sigma_by_degree_nT, radius_m, inclination_deg, vector)
     degs = np.asarray([n for n in degrees if 1 <= n < var.size], dtype=np.int64)
     if degs.size == 0:
         return 0.0
     rho = np.exp(-float(sample_interval_s) / correlation_time_s(degs.astype(np.float64), period_s))
     return math.sqrt(float(np.sum(var[degs] * (1.0 + rho) / (1.0 - rho))))
+
+
+def rotation_derivative(g: FloatArray, h: FloatArray, n_min: int = 1) -> tuple[FloatArray, FloatArray]:
+    """∂(g, h)/∂ψ of a field rotated east about the ITRF z axis by ψ (rad), for the degrees ≥ ``n_min``
+    (0 below): ``g_nm cos mψ − h_nm sin mψ``, ``h_nm cos mψ + g_nm sin mψ`` give ``(−m h_nm, m g_nm)``
+    at ψ = 0, nT/rad, the shapes of ``g``, ``h``."""
+    m = np.arange(g.shape[1], dtype=np.float64)[None, :]
+    keep = (np.arange(g.shape[0]) >= int(n_min))[:, None]
+    return np.where(keep, -m * h, 0.0), np.where(keep, m * g, 0.0)
+
+
+def rotation_sigma_rad(g: FloatArray, h: FloatArray, sigma_by_degree_nT: FloatArray, n_min: int) -> float:
+    """1σ of the rotation ψ about the ITRF z axis (rad) that the coefficient errors of the degrees ≥
+    ``n_min`` hold, with independent errors of ``sigma_by_degree_nT`` (index = degree) on the model
+    ``g``, ``h``: the variance of the least-squares ψ fitted to such an error along
+    :func:`rotation_derivative` d, ``1 / (dᵀ Σ⁻¹ d)`` (0 when nothing rotates).  A rotation of the
+    field is a rotation of the orbit's node (and, near the equator, of its along-track position): the
+    scalar field cannot tell the two apart, so this much of the field error is an orbit error of the
+    same size."""
+    dg, dh = rotation_derivative(g, h, n_min)
+    n = min(dg.shape[0], int(np.asarray(sigma_by_degree_nT).size))
+    info = 0.0
+    for k in range(max(int(n_min), 1), n):
+        if sigma_by_degree_nT[k] > 0.0:
+            d2 = float(np.sum(dg[k, : k + 1] ** 2) + np.sum(dh[k, : k + 1] ** 2))
+            info += d2 / sigma_by_degree_nT[k] ** 2
+    return 1.0 / math.sqrt(info) if info > 0.0 else 0.0
