@@ -58,7 +58,8 @@ def test_vector_draw_is_the_scalar_draw_with_an_attitude() -> None:
     for a, b in zip(scal, vec, strict=True):
         assert a["orbit"] == b["orbit"] and a["epoch"] == b["epoch"]
         assert a["filter"]["initial_position_error_km"] == b["filter"]["initial_position_error_km"]
-        assert (a["sensor"]["noise_nT"], a["sensor"]["seed"]) == (b["sensor"]["noise_nT"], b["sensor"]["seed"])
+        sa, sb = a["sensor"], b["sensor"]
+        assert (sa["noise_nT"], sa["seed"]) == (sb["noise_nT"], sb["seed"])
         assert a["sensor"]["attitude_noise_deg"] == 0.0 and lo <= b["sensor"]["attitude_noise_deg"] <= hi
         assert b["filter"]["measurement"] == "vector" and "measurement" not in a["filter"]
         assert a["name"] != b["name"]
