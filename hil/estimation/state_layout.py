@@ -39,15 +39,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from hil.errors import ConfigError
+from hil.geomag.low_degree import MAX_DEGREE, coefficient_labels
 
 __all__ = ["StateLayout"]
 
 _AXES = ("x", "y", "z")
-#: Highest degree of the Gauss-coefficient corrections (hil.geomag.low_degree.MAX_DEGREE).
-_MAX_CORRECTION_DEGREE = 6
-#: Their names, in order (hil.geomag.low_degree.coefficient_labels).
-_CONSIDER = tuple(f"{c}{n}{m}" for n in range(1, _MAX_CORRECTION_DEGREE + 1)
-                  for m in range(n + 1) for c in (("g",) if m == 0 else ("g", "h")))
+#: Highest degree of the Gauss-coefficient corrections, and their names in order.
+_MAX_CORRECTION_DEGREE = MAX_DEGREE
+_CONSIDER = coefficient_labels(MAX_DEGREE)
 #: Number of corrections of degrees 1..D, by D.
 _N_BY_DEGREE = {d: d * (d + 2) for d in range(_MAX_CORRECTION_DEGREE + 1)}
 

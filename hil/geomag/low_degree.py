@@ -105,10 +105,10 @@ def unit_coefficient_fields_itrf_nT(r_itrf_m: ArrayLike, degree: int = 2,
     single = r.ndim == 1
     r2 = r.reshape(1, 3) if single else r
     if degree > _CLOSED_FORM_DEGREE:
-        out = np.empty((r2.shape[0], k, 3))
-        _unit_fields(np.ascontiguousarray(r2), _unit_prepared(int(degree)), int(degree), out)
         if float(radius_m) != IGRF_REFERENCE_RADIUS_M:
             raise ConfigError("low-degree basis: above degree 3 only the IGRF reference radius")
+        out = np.empty((r2.shape[0], k, 3))
+        _unit_fields(np.ascontiguousarray(r2), _unit_prepared(int(degree)), int(degree), out)
         return out[0] if single else out
     x, y, z = r2[:, 0], r2[:, 1], r2[:, 2]
     rr = np.sqrt(x * x + y * y + z * z)
