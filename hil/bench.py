@@ -21,6 +21,11 @@ What is measured (all on the shipped recording ``recordings/magsat-1980-02-02``,
   filters run in the same passes (``ukf_update_reference_us``, ``ekf_update_reference_us``, their
   ratios ``*_compiled_speedup``, and ``reference_agreement_m``: largest position difference between
   the two UKFs after the pass).
+* **The default filter** (``ukf_default_update_us``, ``ukf_default_update_reference_us``,
+  ``ukf_default_state_dim``): the same pass with the UKF a minimal ``[filter]`` gets, the field-model
+  error at its derived default (:func:`default_filter_scenario`: 24 Gauss-coefficient corrections and
+  the field rotation estimated, L = 33), compiled and reference.  No target; it shows what the
+  field-model states cost beside the benchmark case.
 * **FilterPy peer** (``filterpy_ukf_update_us``, ``speedup_vs_filterpy``): the *same* UKF step
   through ``filterpy.kalman.UnscentedKalmanFilter`` with ``MerweScaledSigmaPoints(L, α, β, κ = 3 − L)``
   and our model functions called the way FilterPy calls them — ``fx(x, dt)`` on ONE sigma point
@@ -100,6 +105,7 @@ from typing import Any, TextIO
 __all__ = [
     "BENCH_KEYS",
     "bench_scenario",
+    "default_filter_scenario",
     "default_recording",
     "estimate_timing",
     "filter_costs",
@@ -193,6 +199,14 @@ def bench_scenario(scenario: Any, kind: str) -> Any:
                 acquisition=False, initial_position_error_km=(1.0, -1.0, 1.0),
                 initial_velocity_error_m_s=(1.0, 1.0, -1.0), sigma_position_km=10.0, sigma_velocity_m_s=10.0,
                 gate_nis=math.inf)
+    return replace(scenario, filter=f)
+
+
+def default_filter_scenario(scenario: Any) -> Any:
+    """The default UKF on the benchmark case: :func:`bench_scenario` with the field-model error left to
+    its derived default (corrections of degrees 1–4 and the field rotation estimated, so L = 33) and no
+    ring-current state."""
+    f = replace(bench_scenario(scenario, "ukf").filter, field_model_error=None, estimate_external_field=False)
     return replace(scenario, filter=f)
 
 
@@ -322,8 +336,11 @@ def filter_costs(rec_dir: str | Path, n_samples: int = 300, repeats: int = 3,
     base = load_scenario(d / "scenario.toml")
     samples = _load_samples(d / "frames.log", n_samples)
     scen = {k: bench_scenario(base, k) for k in ("ukf", "ekf")}
+    scen["ukf_default"] = default_filter_scenario(base)
     impls = {"ukf": ("ukf", "compiled"), "ekf": ("ekf", "compiled"),
-             "ukf_reference": ("ukf", "reference"), "ekf_reference": ("ekf", "reference")}
+             "ukf_reference": ("ukf", "reference"), "ekf_reference": ("ekf", "reference"),
+             "ukf_default": ("ukf_default", "compiled"),
+             "ukf_default_reference": ("ukf_default", "reference")}
     w0 = time.perf_counter()
     for kind, impl in impls.values():  # compile or load the kernels; fill nothing the timed passes reuse
         _time_ours(build_filter(scen[kind], implementation=impl), samples[:3])
@@ -355,11 +372,14 @@ def filter_costs(rec_dir: str | Path, n_samples: int = 300, repeats: int = 3,
 
     ukf, ekf, fpy, fnp = best("ukf"), best("ekf"), best("filterpy"), best("filterpy_numpy")
     ukf_ref, ekf_ref = best("ukf_reference"), best("ekf_reference")
+    dflt, dflt_ref = best("ukf_default"), best("ukf_default_reference")
     return {"ukf_update_us": ukf[0], "ekf_update_us": ekf[0], "ukf_over_ekf": ukf[0] / ekf[0],
             "filterpy_ukf_update_us": fpy[0], "speedup_vs_filterpy": fpy[0] / ukf[0],
             "filterpy_numpy_ukf_update_us": fnp[0], "speedup_vs_filterpy_numpy": fnp[0] / ukf[0],
             "ukf_update_reference_us": ukf_ref[0], "ekf_update_reference_us": ekf_ref[0],
             "ukf_compiled_speedup": ukf_ref[0] / ukf[0], "ekf_compiled_speedup": ekf_ref[0] / ekf[0],
+            "ukf_default_update_us": dflt[0], "ukf_default_update_reference_us": dflt_ref[0],
+            "ukf_default_state_dim": int(build_filter(scen["ukf_default"]).layout.n),
             "ukf_update_median_us": ukf[1], "ekf_update_median_us": ekf[1],
             "filterpy_ukf_update_median_us": fpy[1], "filterpy_numpy_ukf_update_median_us": fnp[1],
             "filterpy_agreement_m": agreement, "filterpy_numpy_agreement_m": agreement_np,
@@ -749,6 +769,9 @@ def format_table(r: dict[str, Any]) -> str:
         ("UKF / EKF", _fmt(r.get("ukf_over_ekf"), "", 2), tgt("ukf_over_ekf")),
         ("  … numpy reference UKF / EKF (same run)", f"{_fmt(r.get('ukf_update_reference_us'), ' µs')} / "
          f"{_fmt(r.get('ekf_update_reference_us'), ' µs')}", ""),
+        (f"default UKF update (field-model states, L = {r.get('ukf_default_state_dim')}), "
+         "compiled / reference", f"{_fmt(r.get('ukf_default_update_us'), ' µs')} / "
+         f"{_fmt(r.get('ukf_default_update_reference_us'), ' µs')}", ""),
         ("FilterPy UKF update (same models, per point)", _fmt(r.get("filterpy_ukf_update_us"), " µs"), ""),
         ("speed-up vs FilterPy", _fmt(r.get("speedup_vs_filterpy"), "×", 1), tgt("speedup_vs_filterpy")),
         ("FilterPy vs ours, position after the pass", _fmt(r.get("filterpy_agreement_m"), " m", 6), ""),

@@ -5,7 +5,8 @@ mean and covariance must agree to ≤ 1e-9 relative (a component's difference ag
 |x_i| + σ_i; a covariance entry against √(P_ii P_jj)).  The recording's own scenario exercises
 acquisition (κ switching, underweighting), the gate, the step detector and the ring-current state;
 a variant adds degree-1 consider parameters (switched on during the run), RSW process noise and
-three vector-bias states; the EKF runs the benchmark case.
+three vector-bias states; another the derived field-model corrections and rotation without the ring
+current; the EKF runs the benchmark case.
 """
 
 from __future__ import annotations
@@ -99,6 +100,22 @@ def test_ukf_consider_rsw_vector_bias_matches_reference(scenario: Scenario) -> N
     ref, _ = _run(sc, "reference", 120)
     cmp_, f_cmp = _run(sc, "compiled", 120)
     assert f_cmp.consider is not None
+    _assert_agree(cmp_, ref)
+
+
+@pytest.mark.parametrize("measurement", [None, "vector"])
+def test_ukf_field_corrections_and_rotation_match_reference(scenario: Scenario,
+                                                             measurement: str | None) -> None:
+    """The derived field-model error (corrections of degrees 1–4 and the rotation, estimated) without the
+    ring current, scalar and vector with three biases: the update kernel's own correction terms."""
+    f = replace(scenario.filter, estimate_external_field=False, measurement=measurement,
+                estimate_bias="xyz" if measurement else scenario.filter.estimate_bias)
+    sc = replace(scenario, filter=f)
+    ref, _ = _run(sc, "reference", 120)
+    cmp_, f_cmp = _run(sc, "compiled", 120)
+    lay = build_filter(sc).layout
+    assert (lay.n_consider, lay.n_rotation, lay.n_external) == (24, 1, 0) and f_cmp.consider is None
+    assert float(np.abs(np.array(ref.x)[-1, lay.consider]).max()) > 0.0  # the corrections moved
     _assert_agree(cmp_, ref)
 
 

@@ -316,6 +316,36 @@ def test_the_field_rotation_state_rotates_the_degrees_above_the_corrections() ->
     assert H[0, i_psi] == pytest.approx(fd, rel=1e-6)
 
 
+@pytest.mark.parametrize("measurement", ["scalar", "vector"])
+def test_compiled_correction_terms_are_the_basis_fields(measurement: str) -> None:
+    """The models' compiled correction terms (sparse unit-coefficient entries and the rotation's synthesis,
+    ``CorrectionTables``) give the u of the explicit basis ``correction_basis_itrf_nT``, for many states."""
+    text = SCEN.replace('field_correction = "consider"\nfield_rotation = false\n', "")
+    text = text.replace("consider_field_degree = 2\nconsider_field_sigma_nT = 3.0\n", "")
+    text += 'estimate_bias = "xyz"\n'
+    if measurement == "vector":
+        text += 'measurement = "vector"\n'
+    b = build_filter(parse_scenario(text))
+    lay = b.layout
+    mdl = b.measurement.for_sample(np.array([0.9, 0.1, -0.3, 0.2]) / np.linalg.norm([0.9, 0.1, -0.3, 0.2]))
+    assert mdl._ctab is not None and lay.n_field == 25
+    rng = np.random.default_rng(3)
+    xs = np.tile(b.x0, (40, 1))
+    xs[:, lay.r] += rng.normal(0.0, 3e5, (40, 3))
+    xs[:, lay.bias] = rng.normal(0.0, 50.0, (40, 3))
+    xs[:, lay.consider] = rng.normal(0.0, 20.0, (40, lay.n_field))
+    t_s = 700.0
+    got = mdl.predict(xs, t_s)
+    M, _ = mdl.prepared_field(t_s)
+    C = mdl.attitude_matrix @ M.T
+    u = np.array([C @ field_itrf_nT(M @ xi[lay.r], *b.igrf.coefficients(
+        float(b.env_cache.lookup(np.array([t_s])).decimal_year[0]))) for xi in xs])
+    u += np.einsum("nk,nki->ni", xs[:, lay.consider], mdl.correction_basis_itrf_nT(xs[:, lay.r] @ M.T)) @ C.T
+    u += xs[:, lay.bias]
+    want = u if measurement == "vector" else np.linalg.norm(u, axis=1, keepdims=True)
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-9)  # nT: rounding of sums of ~3e4 nT
+
+
 def test_pipeline_switches_the_consider_block_on_after_start_h(tmp_path: Path) -> None:
     """Off (σ 1e-6 nT) until consider_field_start_h, then σ_c² I with no correlation; the switch survives a
     snapshot/restore; the consider means stay 0 throughout (zero gain)."""

@@ -274,3 +274,52 @@ def test_a_tiny_p0_with_a_large_error_stays_acquiring_until_the_arc_restarts(rec
     assert not np.any((modes == "tracking") & (rss > 20.0)), "tracking while far off"
     # handed over from the restarted arc at about 10 h: below the sweep's 5 km by the end of the arc
     assert modes[-1] == "tracking" and np.all(rss[-10:] < 5.0), rss[-10:]
+
+
+@pytest.mark.parametrize("measurement", ["scalar", "vector"])
+def test_an_initial_estimate_below_the_surface_is_lifted_and_acquires(recording: Path,
+                                                                      measurement: str) -> None:
+    """An initial error of 980 km straight down (inside the envelope, below the surface at 600 km): the
+    initial state is moved radially to the nominal orbit radius (an event says so), states the UKF's
+    acquisition updates make impossible never hold the filter back in time (every state record is at
+    its sample's time: a restart from an old state would make every later prediction longer), and the
+    batch hands over to a filter that tracks below 5 km."""
+    from hil.physics.orbits import kepler_to_cartesian
+    from hil.scenario import parse_scenario
+
+    base = load_scenario(recording / "scenario.toml")
+    o = base.orbit
+    r0, _ = kepler_to_cartesian(o.semi_major_axis_m, o.eccentricity_value, math.radians(o.inclination_deg),
+                                math.radians(o.raan_deg), math.radians(o.arg_perigee_deg),
+                                math.radians(o.true_anomaly_deg), 3.986004415e14)
+    d = base.to_dict()
+    down_km = -980.0 * np.asarray(r0) / np.linalg.norm(r0)
+    d["filter"].update({"initial_position_error_km": [float(v) for v in down_km],
+                        "initial_velocity_error_m_s": [0.0, 0.0, 0.0]})
+    if measurement == "vector":
+        d["filter"]["measurement"] = "vector"
+    sc = parse_scenario(d, source=f"below-surface-{measurement}")
+    bundle = build_filter(sc)
+    assert not physically_possible(bundle.x0, bundle.P0, bundle.layout.r)
+
+    class Behind(Track):
+        def __init__(self) -> None:
+            super().__init__()
+            self.lag_s: list[float] = []
+
+        def on_state(self, rec: Any) -> None:
+            super().on_state(rec)
+            self.lag_s.append(rec.t_s - bundle.filter.t_s)
+
+    track = Behind()
+    truth = TruthSink(TruthTable.from_csv(recording / "truth.csv"), [track])
+    pipe = Pipeline(bundle, sc, [track, truth], rx_is_mission_time=True)
+    for ev in iter_frames(recording / "frames.log"):
+        pipe.on_frame(*ev)
+    pipe.close()
+    first = pipe.modes.events[0]
+    assert first.kind == "impossible_state" and first.t_s == 0.0 and "nominal orbit radius" in first.detail
+    assert max(abs(v) for v in track.lag_s) < 1e-6
+    assert "handover" in [e.kind for e in pipe.modes.events]
+    rss = np.array(track.rss_km)
+    assert track.mode[-1] == "tracking" and np.all(rss[-10:] < 5.0), rss[-10:]

@@ -89,6 +89,18 @@ class ModeController:
         self._reacquire_var = (max(REACQUIRE_SIGMA_M, math.sqrt(float(P0[0, 0]))) ** 2,
                                max(n_mot * REACQUIRE_SIGMA_M, math.sqrt(float(P0[3, 3]))) ** 2)
         self._rs, self._vs = rs, vs
+        force = getattr(getattr(bundle, "process", None), "force", None)  # an orbit filter's process model
+        gm = None if force is None else float(force.gravity.gm_m3_s2)
+        self._a_nominal_m = (None if gm is None
+                             else (gm * (self.period_s / (2.0 * math.pi)) ** 2) ** (1.0 / 3.0))
+        if self._a_nominal_m is not None and not physically_possible(np.asarray(f.x), np.asarray(f.P), rs):
+            lifted = self._lifted(f.state)
+            if lifted is not None:  # e.g. an initial error that puts the estimate below the surface
+                f.set_state(lifted)
+                self.arc_start = f.state
+                self.events.append(ModeEvent("impossible_state", float(f.t_s),
+                                             "initial state not physically possible: moved radially to "
+                                             f"the nominal orbit radius {self._a_nominal_m / 1e3:.0f} km"))
         self._good: tuple[float, FloatArray, FloatArray] = (float(f.t_s), np.asarray(f.x), np.asarray(f.P))
         self.apply()
 
@@ -274,9 +286,79 @@ class ModeController:
         P[3:6, 3:6] = np.eye(3) * vv
         return FilterState(st.t_s, st.x, P, st.n_updates, st.n_rejected, 0, st.step_detector)
 
+    def _lifted(self, st: FilterState) -> FilterState | None:
+        """``st`` with its position moved radially to the nominal orbit radius and its velocity turned
+        perpendicular to it at the circular speed there (a possible orbit near the impossible one), its
+        covariance kept; None when the position has no direction (not finite or zero)."""
+        a = self._a_nominal_m
+        if a is None:
+            return None
+        x = np.array(st.x, dtype=np.float64)
+        r, v = x[self._rs], x[self._vs]
+        rn = float(np.linalg.norm(r))
+        if not (math.isfinite(rn) and rn > 0.0 and np.isfinite(v).all()):
+            return None
+        u = r / rn
+        vt = v - float(v @ u) * u
+        if float(np.linalg.norm(vt)) < 1e-9 * max(float(np.linalg.norm(v)), 1.0):
+            vt = np.cross(u, np.array([0.0, 0.0, 1.0]) if abs(u[2]) < 0.9 else np.array([1.0, 0.0, 0.0]))
+        x[self._rs] = u * a
+        x[self._vs] = vt / float(np.linalg.norm(vt)) * (2.0 * math.pi * a / self.period_s)
+        P = np.asarray(st.P)
+        if not np.isfinite(P).all():
+            return None
+        return FilterState(st.t_s, x, P, st.n_updates, st.n_rejected, 0, st.step_detector)
+
+    def _coast(self, t_s: float, st: FilterState) -> FilterState | None:
+        """The last possible state's mean propagated to ``t_s`` without process noise (its covariance kept);
+        if that orbit is not possible at ``t_s`` (it decayed into the Earth), the propagated state
+        :meth:`_lifted`, and if the propagation gives no finite state, the last possible state lifted and
+        then propagated.  None when none of these is possible."""
+        t_good, x_good, P_good = self._good
+        if not t_s > t_good:
+            return None
+        good = FilterState(t_good, np.asarray(x_good), np.asarray(P_good), st.n_updates, st.n_rejected, 0,
+                           st.step_detector)
+        x = self._propagated(good, t_s)
+        if x is not None and physically_possible(x, good.P, self._rs):
+            return FilterState(float(t_s), x, good.P, st.n_updates, st.n_rejected, 0, st.step_detector)
+        if x is not None:
+            lifted = self._lifted(FilterState(float(t_s), x, good.P, st.n_updates, st.n_rejected, 0,
+                                              st.step_detector))
+        else:
+            base = self._lifted(good)
+            xl = None if base is None else self._propagated(base, t_s)
+            lifted = None if xl is None else FilterState(float(t_s), xl, good.P, st.n_updates, st.n_rejected,
+                                                         0, st.step_detector)
+        if lifted is None or not physically_possible(np.asarray(lifted.x), good.P, self._rs):
+            return None
+        return lifted
+
+    def _propagated(self, st: FilterState, t_s: float) -> FloatArray | None:
+        """``st``'s mean propagated to ``t_s`` without process noise, or None if not finite."""
+        try:
+            x = self.bundle.process.propagate(np.asarray(st.x)[None, :], np.zeros((1, self.layout.q)),
+                                              st.t_s, float(t_s))[0]
+        except (ArithmeticError, ValueError, RuntimeError):
+            return None
+        return x if np.isfinite(x).all() else None
+
     def _lose(self, t_s: float, kind: str, detail: str, impossible: bool = False) -> ModeEvent:
         f = self.filter
         st = f.state
+        if impossible and self.acquiring and self.method == "batch" and not self.handed_over:
+            # already collecting an arc: the UKF (spread over the whole prior) left the possible states;
+            # its samples stay in the arc, and the filter goes on from the last possible state coasted to
+            # the present, re-inflated, so that the next prediction is one interval again
+            coast = self._coast(t_s, st)
+            if coast is not None:
+                new = self._inflated(coast)
+                f.set_state(new)
+                self._good = (new.t_s, new.x, new.P)
+                self.apply()
+                ev = ModeEvent(kind, float(t_s), detail + "; the arc goes on")
+                self.events.append(ev)
+                return ev
         if impossible:  # restart from the last possible state (propagated no further) rather than garbage
             t_good, x_good, P_good = self._good
             st = FilterState(t_good, x_good, P_good, st.n_updates, st.n_rejected, 0, st.step_detector)

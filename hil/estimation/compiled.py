@@ -55,7 +55,7 @@ from numba import njit
 from numpy.typing import NDArray
 
 from hil.estimation.ekf import ExtendedKalmanFilter
-from hil.estimation.field_measurement import FieldMeasurementModel
+from hil.estimation.field_measurement import CorrectionTables, FieldMeasurementModel
 from hil.estimation.orbit_process import (
     _BOWRING_ITERATIONS,
     _F_BFIXED,
@@ -594,11 +594,15 @@ def _field_points(ri, cb, nmax, V, W, B):  # pragma: no cover - compiled
 
 @njit(cache=True)
 def _ukf_update_kernel(x, chol, gamma, wm0, wc0, w, M, Cm, cb, nmax, i_bias, n_bias_obs, i_ext, axis, qi,
-                       vector, y_pred, Pyy, Pxy):  # pragma: no cover - compiled
+                       vector, i_corr, ent_k, ent_j, ent_i, ent_n, ent_m, ent_v, cb_rot, i_rot,
+                       y_pred, Pyy, Pxy):  # pragma: no cover - compiled
     """Redrawn sigma points (2n + 1) of (x, chol), h at each, ``ŷ (m,)``, ``P_yy (m, m)``, ``P_xy (n, m)``.
 
-    h = |u| (or u), u = C B_ITRF(M r) + b [+ e C E(M r)], as
-    :meth:`hil.estimation.field_measurement.FieldMeasurementModel.predict`."""
+    h = |u| (or u), u = C (B_ITRF(M r) [+ Σ_k c_k B_k + ψ B_ψ]) + b [+ e C E(M r)], as
+    :meth:`hil.estimation.field_measurement.FieldMeasurementModel.predict`; the corrections c start at
+    state index ``i_corr`` and are the entries of a
+    :class:`~hil.estimation.field_measurement.CorrectionTables` (none when ``ent_k`` is empty), ψ is at
+    ``i_rot`` (−1: none)."""
     n = x.shape[0]
     N = 2 * n + 1
     m = y_pred.shape[0]
@@ -619,6 +623,31 @@ def _ukf_update_kernel(x, chol, gamma, wm0, wc0, w, M, Cm, cb, nmax, i_bias, n_b
     W = np.empty((nmax + 2, nmax + 2, N))
     B = np.empty((3, N))
     _field_points(ri, cb, nmax, V, W, B)
+    for e in range(ent_k.shape[0]):  # the unit-coefficient fields, entry by entry (sparse)
+        col = i_corr + ent_k[e]
+        ii = ent_i[e]
+        nn = ent_n[e]
+        mm = ent_m[e]
+        v = ent_v[e]
+        if ent_j[e] == 0:
+            for p in range(N):
+                B[ii, p] += Xs[p, col] * v * V[nn, mm, p]
+        else:
+            for p in range(N):
+                B[ii, p] += Xs[p, col] * v * W[nn, mm, p]
+    if i_rot >= 0:  # ψ times the rotation's field
+        Rp = np.empty(N)
+        for ii in range(3):
+            for p in range(N):
+                Rp[p] = 0.0
+            for nn in range(nmax + 2):
+                for mm in range(nn + 1):
+                    r0 = cb_rot[ii, 0, nn, mm]
+                    r1 = cb_rot[ii, 1, nn, mm]
+                    for p in range(N):
+                        Rp[p] += r0 * V[nn, mm, p] + r1 * W[nn, mm, p]
+            for p in range(N):
+                B[ii, p] += Xs[p, i_rot] * Rp[p]
     Y = np.empty((N, m))
     u = np.empty(3)
     ev = np.empty(3)
@@ -908,6 +937,12 @@ def _ekf_predict_kernel(x, P, Qw, nd, has_b, i_bias, n_bias, j_wbias, i_ext, n_e
 # --------------------------------------------------------------------------------------------------
 
 
+#: Stage times a :class:`StageArrays` miss evaluates at most: the ``ahead`` predictions of a cadence up to
+#: 2 min at 6 s steps; a long one-off interval (a hand-over from the acquisition fit, a gap) looks ahead by
+#: fewer predictions, down to itself alone.
+_STAGE_TIMES_AHEAD = 4096
+
+
 class StageArrays:
     """Geometry at the RK4 stage times of predictions, in arrays, computed ``ahead`` predictions at a time.
 
@@ -917,8 +952,8 @@ class StageArrays:
     more, so the same key with another nsub is another entry); a miss looks up the stage times of
     ``(t₀ + j Δt, t₁ + j Δt)``, j < ``ahead``, Δt = t₁ − t₀, with this nsub in one
     :meth:`EnvironmentCache.lookup` that evaluates only the stage times not cached yet (the values depend
-    on the time alone, so they are the reference's).  At most ``4·ahead`` predictions are kept, the
-    oldest dropped first.
+    on the time alone, so they are the reference's); j stops earlier when the stage times would exceed
+    :data:`_STAGE_TIMES_AHEAD`.  At most ``4·ahead`` predictions are kept, the oldest dropped first.
     """
 
     def __init__(self, process: OrbitProcessModel, ahead: int = 100) -> None:
@@ -938,7 +973,8 @@ class StageArrays:
     def _fill(self, t0: float, t1: float, nsub: int, h: float) -> None:
         span = t1 - t0
         K = 2 * nsub + 1
-        j = np.arange(self.ahead, dtype=np.float64)
+        ahead = max(1, min(self.ahead, _STAGE_TIMES_AHEAD // K))
+        j = np.arange(ahead, dtype=np.float64)
         t0s = t0 + span * j
         t0s[0] = t0
         t1s = t0s + span
@@ -946,9 +982,9 @@ class StageArrays:
         stages = t0s[:, None] + (0.5 * h) * np.arange(K, dtype=np.float64)[None, :]
         stages[:, -1] = t1s
         se = self.process.env_cache.lookup(stages.reshape(-1), fresh=False)
-        ms = se.m_j2000_to_itrf.reshape(self.ahead, K, 3, 3)
-        suns = se.sun_j2000_m.reshape(self.ahead, K, 3)
-        moons = se.moon_j2000_m.reshape(self.ahead, K, 3)
+        ms = se.m_j2000_to_itrf.reshape(ahead, K, 3, 3)
+        suns = se.sun_j2000_m.reshape(ahead, K, 3)
+        moons = se.moon_j2000_m.reshape(ahead, K, 3)
         for i, (a, b) in enumerate(zip(t0s.tolist(), t1s.tolist(), strict=True)):
             self._d[(EnvironmentCache.key(a), EnvironmentCache.key(b), nsub)] = (
                 np.ascontiguousarray(ms[i]), np.ascontiguousarray(suns[i]), np.ascontiguousarray(moons[i]))
@@ -963,10 +999,13 @@ def _process_args(proc: OrbitProcessModel) -> tuple[Any, ...]:
 
 
 def _measurement_inputs(model: FieldMeasurementModel, t_s: float, gradient: bool) -> tuple[Any, ...] | None:
-    """``(M, A, cb, cg, i_bias, n_bias_obs, i_ext, axis, q, vector)`` for the kernels (A the attitude
-    body ← J2000, None without one), or None when the model needs the reference (consider
-    parameters, no attitude bound where one is needed)."""
-    if model._corrections:
+    """``(M, A, cb, cg, i_bias, n_bias_obs, i_ext, axis, q, vector, corrections)`` for the kernels (A the
+    attitude body ← J2000, None without one; ``corrections`` the model's
+    :class:`~hil.estimation.field_measurement.CorrectionTables` or None), or None when the model needs
+    the reference (field-model corrections without compiled tables or with a Jacobian, no attitude
+    bound where one is needed)."""
+    tab = model._ctab
+    if model._corrections and (tab is None or gradient):
         return None
     lay = model.layout
     if gradient:
@@ -984,8 +1023,11 @@ def _measurement_inputs(model: FieldMeasurementModel, t_s: float, gradient: bool
     axis = model._ext_axis
     i_ext = lay.external_start if axis is not None else -1
     return (M, A, cb, cg, lay.bias_start, n_obs, i_ext, _NO_AXIS if axis is None else axis, model._ext_q,
-            bool(model._vector))
+            bool(model._vector), tab)
 
+
+#: Empty correction tables by model degree (the kernels' arguments when a model has no corrections).
+_NO_CORRECTIONS: dict[int, CorrectionTables] = {}
 
 _EYE3 = np.eye(3)
 _EYE3.setflags(write=False)
@@ -1114,7 +1156,11 @@ class CompiledUKF(UnscentedKalmanFilter):
                   else None)
         if inputs is None:
             return super()._measurement_moments(model, t_s, m)
-        M, A, cb, _, i_bias, n_obs, i_ext, axis, qi, vector = inputs
+        M, A, cb, _, i_bias, n_obs, i_ext, axis, qi, vector, tab = inputs
+        if tab is None:
+            tab = _NO_CORRECTIONS.get(model.igrf.nmax)
+            if tab is None:
+                tab = _NO_CORRECTIONS[model.igrf.nmax] = CorrectionTables(0, 0, None, model.igrf.nmax)
         Cm = _body_from_itrf(A, M)
         x = self._x
         n = x.shape[0]
@@ -1122,8 +1168,10 @@ class CompiledUKF(UnscentedKalmanFilter):
         y_pred = np.empty(m)
         Pyy = np.empty((m, m))
         Pxy = np.empty((n, m))
-        _ukf_update_kernel(x, self._chol, wts.gamma, float(wts.wm[0]), float(wts.wc[0]), wts.w, M, Cm, cb,
-                           model.igrf.nmax, i_bias, n_obs, i_ext, axis, qi, vector, y_pred, Pyy, Pxy)
+        args = (x, self._chol, wts.gamma, float(wts.wm[0]), float(wts.wc[0]), wts.w, M, Cm, cb,
+                model.igrf.nmax, i_bias, n_obs, i_ext, axis, qi, vector, tab.start, *tab.entries(),
+                tab.cb_rot, tab.i_rot, y_pred, Pyy, Pxy)
+        _ukf_update_kernel(*args)
         return y_pred, Pyy, Pxy, None, "redrawn"
 
     def _posterior(self, K: FloatArray, S: FloatArray, Pxy: FloatArray, Pyy: FloatArray, H: FloatArray | None,
@@ -1183,7 +1231,7 @@ class CompiledEKF(ExtendedKalmanFilter):
                   if isinstance(model, FieldMeasurementModel) and model.m == m else None)
         if inputs is None:
             return super()._measurement_moments(model, t_s, m)
-        M, A, cb, cg, i_bias, n_obs, i_ext, axis, qi, vector = inputs
+        M, A, cb, cg, i_bias, n_obs, i_ext, axis, qi, vector, _ = inputs
         Cm = _body_from_itrf(A, M)
         n = self._x.shape[0]
         n_h = model.layout.n_bias if (model._uses_bias or vector) else 0

@@ -64,13 +64,14 @@ from hil.estimation.state_layout import StateLayout
 from hil.geomag.external import DEFAULT_INDUCTION_RATIO, ring_current_basis_itrf, ring_current_gradient_itrf
 from hil.geomag.igrf import (
     IGRFModel,
+    contract,
     field_at_point,
     field_gradient_at_point,
     field_itrf_nT,
     prepare_field,
     prepare_synthesis,
 )
-from hil.geomag.low_degree import unit_coefficient_fields_itrf_nT
+from hil.geomag.low_degree import _unit_prepared, unit_coefficient_fields_itrf_nT
 from hil.physics.forces import Environment
 from hil.physics.time import Time
 
@@ -105,6 +106,79 @@ def _predict_batch(r_j2000, m, c, b3, cb, nmax, want_vector):  # pragma: no cove
         if not want_vector:
             out[k, 0] = math.sqrt(s)
     return out
+
+
+@njit(cache=True, inline="always")
+def _add_corrections(work, xc, ent_k, ent_j, ent_i, ent_n, ent_m, ent_v, cb_rot, psi, ndeg, b):
+    # pragma: no cover - compiled
+    """b (3,) += Σ_k c_k B_k + ψ B_ψ at the point whose solid harmonics are in ``work`` (to ``ndeg``):
+    the sparse unit-coefficient terms (:class:`CorrectionTables`) with ``xc`` the corrections, then
+    ψ times the rotation's synthesis (skipped at ψ = 0 or without a rotation state)."""
+    for e in range(ent_k.shape[0]):
+        b[ent_i[e]] += xc[ent_k[e]] * ent_v[e] * work[ent_j[e], ent_n[e], ent_m[e]]
+    if psi != 0.0:
+        for i in range(3):
+            b[i] += psi * contract(cb_rot[i], work, ndeg)
+
+
+@njit(cache=True)
+def _predict_batch_corrected(r_j2000, m, c, b3, cb, nmax, xc, ent_k, ent_j, ent_i, ent_n, ent_m, ent_v,
+                             cb_rot, xpsi, want_vector):  # pragma: no cover - compiled
+    """:func:`_predict_batch` with the field-model corrections: u = C (B + Σ c_k B_k + ψ B_ψ) + b for N
+    points; ``xc`` (N, K) the corrections, ``xpsi`` (N,) the rotation (zeros without one)."""
+    n = r_j2000.shape[0]
+    out = np.empty((n, 3 if want_vector else 1))
+    work = np.empty((2, nmax + 2, nmax + 2))
+    bi = np.empty(3)
+    for k in range(n):
+        x = m[0, 0] * r_j2000[k, 0] + m[0, 1] * r_j2000[k, 1] + m[0, 2] * r_j2000[k, 2]
+        y = m[1, 0] * r_j2000[k, 0] + m[1, 1] * r_j2000[k, 1] + m[1, 2] * r_j2000[k, 2]
+        z = m[2, 0] * r_j2000[k, 0] + m[2, 1] * r_j2000[k, 1] + m[2, 2] * r_j2000[k, 2]
+        field_at_point(x, y, z, cb, nmax, work, bi)
+        _add_corrections(work, xc[k], ent_k, ent_j, ent_i, ent_n, ent_m, ent_v, cb_rot, xpsi[k], nmax + 1, bi)
+        s = 0.0
+        for i in range(3):
+            u = c[i, 0] * bi[0] + c[i, 1] * bi[1] + c[i, 2] * bi[2] + b3[k, i]
+            if want_vector:
+                out[k, i] = u
+            s += u * u
+        if not want_vector:
+            out[k, 0] = math.sqrt(s)
+    return out
+
+
+class CorrectionTables:
+    """The field-model corrections in the form the compiled kernels contract with the solid harmonics.
+
+    A unit Gauss coefficient of degree n has synthesis coefficients (:func:`hil.geomag.igrf.prepare_field`)
+    on a handful of the harmonics V, W of degree n + 1 only, so the K unit fields are held as their
+    nonzero entries: entry e adds ``c[k_e] · v_e · {V, W}[j_e][n_e, m_e]`` to component ``i_e`` (ITRF).
+    The rotation's field (per µrad) is a full synthesis ``cb_rot`` (3, 2, nmax+2, nmax+2), zero without
+    a rotation state.  ``n_coef`` corrections start at state index ``start``; the rotation, if any, is
+    at ``i_rot`` (−1 without)."""
+
+    __slots__ = ("start", "n_coef", "i_rot", "k", "j", "i", "n", "m", "v", "cb_rot")
+
+    def __init__(self, degree: int, start: int, rotation: tuple[FloatArray, FloatArray] | None,
+                 nmax: int) -> None:
+        self.start = int(start)
+        self.n_coef = degree * (degree + 2)
+        self.i_rot = self.start + self.n_coef if rotation is not None else -1
+        ent: list[tuple[int, int, int, int, int, float]] = []
+        if degree:
+            cbs = _unit_prepared(degree)
+            for k, i, j, n, m in zip(*np.nonzero(cbs), strict=True):
+                ent.append((int(k), int(j), int(i), int(n), int(m), float(cbs[k, i, j, n, m])))
+        cols = list(zip(*ent, strict=True)) if ent else [()] * 6
+        self.k, self.j, self.i, self.n, self.m = (np.array(c, dtype=np.int64) for c in cols[:5])
+        self.v = np.array(cols[5], dtype=np.float64)
+        self.cb_rot = (prepare_field(rotation[0], rotation[1], nmax) if rotation is not None
+                       else np.zeros((3, 2, nmax + 2, nmax + 2)))
+
+    def entries(self) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64], NDArray[np.int64],
+                               NDArray[np.int64], FloatArray]:
+        """``(k, j, i, n, m, v)`` of the unit-coefficient entries."""
+        return self.k, self.j, self.i, self.n, self.m, self.v
 
 
 class _PrepEntry:
@@ -253,6 +327,8 @@ class FieldMeasurementModel:
             self._rot = (np.ascontiguousarray(rotation_coefficients[0], dtype=np.float64),
                          np.ascontiguousarray(rotation_coefficients[1], dtype=np.float64))
         self._corrections = bool(self._consider_degree or self._rot is not None)
+        self._ctab = (CorrectionTables(self._consider_degree, layout.consider.start, self._rot, igrf.nmax)
+                      if self._corrections and self._consider_degree <= igrf.nmax else None)
 
     # ----------------------------------------------------------------- attitude
     @staticmethod
@@ -343,18 +419,26 @@ class FieldMeasurementModel:
         M, cb = self.prepared_field(t_s)
         C = self._c_matrix(M)
         r = np.ascontiguousarray(x2[:, self.layout.r])
-        if self._corrections or self._ext_axis is not None:
-            u = _predict_batch(r, M, C, self._bias3(x2), cb, self.igrf.nmax, True)  # u = C B + b (N, 3)
-            r_itrf = r @ M.T
-            if self._corrections:
-                basis = self.correction_basis_itrf_nT(r_itrf)  # (N, K, 3) ITRF
-                u = u + np.einsum("nk,nki->ni", x2[:, self.layout.consider], basis) @ C.T
-            if self._ext_axis is not None:
-                e = ring_current_basis_itrf(r_itrf, self._ext_axis, self._ext_q)  # (N, 3) ITRF per nT
-                u = u + (x2[:, self.layout.external] * e) @ C.T
-            y = u if self._vector else np.sqrt(np.einsum("ni,ni->n", u, u)).reshape(-1, 1)
-        else:
+        tab = self._ctab
+        ext = self._ext_axis
+        if not self._corrections and ext is None:
             y = _predict_batch(r, M, C, self._bias3(x2), cb, self.igrf.nmax, self._vector)
+            return y[0] if single else y
+        want = self._vector or ext is not None or tab is None  # u as a vector, its norm taken below
+        if tab is not None:  # u = C (B + Σ c_k B_k + ψ B_ψ) + b in one kernel
+            xc = np.ascontiguousarray(x2[:, tab.start:tab.start + tab.n_coef])
+            xpsi = np.ascontiguousarray(x2[:, tab.i_rot]) if tab.i_rot >= 0 else np.zeros(x2.shape[0])
+            u = _predict_batch_corrected(r, M, C, self._bias3(x2), cb, self.igrf.nmax, xc, *tab.entries(),
+                                         tab.cb_rot, xpsi, want)
+        else:
+            u = _predict_batch(r, M, C, self._bias3(x2), cb, self.igrf.nmax, want)  # u = C B + b
+            if self._corrections:  # a correction degree above the model's (no compiled tables)
+                basis = self.correction_basis_itrf_nT(r @ M.T)  # (N, K, 3) ITRF
+                u = u + np.einsum("nk,nki->ni", x2[:, self.layout.consider], basis) @ C.T
+        if ext is not None:
+            e = ring_current_basis_itrf(r @ M.T, ext, self._ext_q)  # (N, 3) ITRF per nT
+            u = u + (x2[:, self.layout.external] * e) @ C.T
+        y = u if (self._vector or not want) else np.sqrt(np.einsum("ni,ni->n", u, u)).reshape(-1, 1)
         return y[0] if single else y
 
     def predict_with_jacobian(self, x: ArrayLike, t_s: float) -> tuple[FloatArray, FloatArray]:
