@@ -1,4 +1,4 @@
-"""The ``firmware-sim`` command line: generate, play, import.
+"""The ``firmware-sim`` command line: generate, play, import::
 
     firmware-sim generate SCENARIO.toml --out DIR [--faults SPEC] [--quiet]
     firmware-sim play DIR/frames.log [--interface I] [--channel C] [--speed X] [--start-offset S]

@@ -12,24 +12,24 @@ Every injection is written to :attr:`FaultInjector.ledger` so a test can compare
 decoder's :attr:`~hil.can.codec.SampleAssembler.counts`.
 
 Spec string (``FaultSpec.parse``), comma-separated ``key=value`` items, e.g.
-``"drop=0.01,dup=0.005,reorder=0.005,crc=0.002,dlc=0.001,bias_step=3600:x:50,jump=7200:200,freeze=100:5"``:
+``"drop=0.01,dup=0.005,reorder=0.005,crc=0.002,dlc=0.001,bias_step=3600:x:50,jump=7200:200,freeze=100:5"``::
 
-==================  ======================================================================
-``drop=R``          drop a frame; ``R`` is a probability per frame (``0.01``) or explicit
-``dup=R``           0-based frame indices of the clean stream, ``@i/j/k`` (``drop=@7/12``).
-``reorder=R``       swap the frame with the next one (which then gets no other fault)
-``crc=R``           flip one random bit of the 8 data bytes (CRC-8 detects every 1-bit error)
-``dlc=R``           truncate the frame to a random length 0..7 (wrong DLC)
-``unknown=R``       insert, after the frame, a frame with a random ID that is not ours
-``nan=R``           sample level (``R`` per sample / sample indices): one random field axis NaN
-``sat=R``           sample level: one random field axis beyond range (→ saturated code)
-``bias_step=T:A:B`` from ``T`` s after the first sample on, add ``B`` nT on axis ``A`` (x|y|z);
-                    repeatable, steps add up
-``jump=T:S[:A]``    one-sample outlier of ``S`` nT at the first sample at or after ``T`` s; axis
-                    ``A`` = x|y|z|mag (default ``mag``: along the field, so |B| changes by S)
-``freeze=N:K``      samples N..N+K−1 (sample indices) all carry sample N's counter; repeatable
-``seed=S``          seed of the generators (default 0)
-==================  ======================================================================
+    ==================  ======================================================================
+    ``drop=R``          drop a frame; ``R`` is a probability per frame (``0.01``) or explicit
+    ``dup=R``           0-based frame indices of the clean stream, ``@i/j/k`` (``drop=@7/12``).
+    ``reorder=R``       swap the frame with the next one (which then gets no other fault)
+    ``crc=R``           flip one random bit of the 8 data bytes (CRC-8 detects every 1-bit error)
+    ``dlc=R``           truncate the frame to a random length 0..7 (wrong DLC)
+    ``unknown=R``       insert, after the frame, a frame with a random ID that is not ours
+    ``nan=R``           sample level (``R`` per sample / sample indices): one random field axis NaN
+    ``sat=R``           sample level: one random field axis beyond range (→ saturated code)
+    ``bias_step=T:A:B`` from ``T`` s after the first sample on, add ``B`` nT on axis ``A`` (x|y|z);
+                        repeatable, steps add up
+    ``jump=T:S[:A]``    one-sample outlier of ``S`` nT at the first sample at or after ``T`` s; axis
+                        ``A`` = x|y|z|mag (default ``mag``: along the field, so |B| changes by S)
+    ``freeze=N:K``      samples N..N+K−1 (sample indices) all carry sample N's counter; repeatable
+    ``seed=S``          seed of the generators (default 0)
+    ==================  ======================================================================
 
 Frame-level faults are exclusive per frame: one uniform draw per frame against the cumulative
 probabilities in the order drop, dup, reorder, crc, dlc, unknown (explicit indices win, in the

@@ -9,33 +9,33 @@ CSV format
 ----------
 UTF-8 text, comma-separated, one header line naming the columns (any order; extra columns are an
 error so that a typo is not silently ignored), one row per sample, times strictly increasing.
-Lines starting with ``#`` and blank lines are skipped.
+Lines starting with ``#`` and blank lines are skipped::
 
-=================================  =========================================================
-columns                            meaning
-=================================  =========================================================
-``time_utc``                       **required**; ISO-8601 UTC, e.g. ``1980-02-02T00:00:12.000Z``
-**position** — exactly one group:
-``x_m, y_m, z_m``                  J2000 (EME2000) position, m
-``x_itrf_m, y_itrf_m, z_itrf_m``   ITRF position, m (turned into J2000 with the IERS EOP)
-``lat_deg, lon_deg, radius_m``     geocentric latitude, longitude (deg) and radius (m), ITRF
-                                   (Swarm MAG L1b: ``Latitude, Longitude, Radius``)
-**velocity** — optional:
-``vx_m_s, vy_m_s, vz_m_s``         J2000 velocity, m/s; absent → derivative of a quintic
-                                   interpolating spline of the J2000 positions (smooth; error
-                                   ≈ 1 mm/s at 12 s sampling, ≈ 0.1 m/s at 60 s)
-**field** — exactly one group:
-``bx_body_nT, by_body_nT,          measured field in the body frame, nT (needs the quaternion)
-bz_body_nT``
-``bx_j2000_nT, by_j2000_nT,        measured field in J2000 axes, nT
-bz_j2000_nT``
-``b_n_nT, b_e_nT, b_c_nT``         measured field in geocentric North–East–Centre axes at the
-                                   position, nT (Swarm ``B_NEC``)
-**attitude** — optional except with body-frame fields:
-``q0, q1, q2, q3``                 ``q_body_from_j2000``, scalar first, the bus convention
-                                   (``v_body = quat_to_matrix(q) · v_J2000``, hil.physics.attitude)
-``status``                         optional integer Status bits (hil.can.codec.Status)
-=================================  =========================================================
+    =================================  =========================================================
+    columns                            meaning
+    =================================  =========================================================
+    ``time_utc``                       **required**; ISO-8601 UTC, e.g. ``1980-02-02T00:00:12.000Z``
+    **position** — exactly one group:
+    ``x_m, y_m, z_m``                  J2000 (EME2000) position, m
+    ``x_itrf_m, y_itrf_m, z_itrf_m``   ITRF position, m (turned into J2000 with the IERS EOP)
+    ``lat_deg, lon_deg, radius_m``     geocentric latitude, longitude (deg) and radius (m), ITRF
+                                       (Swarm MAG L1b: ``Latitude, Longitude, Radius``)
+    **velocity** — optional:
+    ``vx_m_s, vy_m_s, vz_m_s``         J2000 velocity, m/s; absent → derivative of a quintic
+                                       interpolating spline of the J2000 positions (smooth; error
+                                       ≈ 1 mm/s at 12 s sampling, ≈ 0.1 m/s at 60 s)
+    **field** — exactly one group:
+    ``bx_body_nT, by_body_nT,          measured field in the body frame, nT (needs the quaternion)
+    bz_body_nT``
+    ``bx_j2000_nT, by_j2000_nT,        measured field in J2000 axes, nT
+    bz_j2000_nT``
+    ``b_n_nT, b_e_nT, b_c_nT``         measured field in geocentric North–East–Centre axes at the
+                                       position, nT (Swarm ``B_NEC``)
+    **attitude** — optional except with body-frame fields:
+    ``q0, q1, q2, q3``                 ``q_body_from_j2000``, scalar first, the bus convention
+                                       (``v_body = quat_to_matrix(q) · v_J2000``, hil.physics.attitude)
+    ``status``                         optional integer Status bits (hil.can.codec.Status)
+    =================================  =========================================================
 
 With a J2000 or NEC field and a quaternion, the body-frame field sent is ``A(q) · b_J2000``; without
 a quaternion the attitude is *inertial*: ``q = (1, 0, 0, 0)`` and the body frame is J2000.

@@ -192,8 +192,8 @@ def machine_info() -> dict[str, Any]:
 
 def bench_scenario(scenario: Any, kind: str) -> Any:
     """The benchmark case from a recording's scenario (module docstring): Case E + x bias, ``kind``; the
-    field error model off (the case's L stays 13; its consider parameters would add 8 and take the
-    numpy measurement path, :mod:`hil.estimation.compiled`)."""
+    field error model off (the case's L stays 13; the field-model states would add 25, the
+    :func:`default_filter_scenario`)."""
     f = replace(scenario.filter, type=kind, dynamics="E", estimate_bias="x", measurement=None,
                 field_model_error="off",
                 acquisition=False, initial_position_error_km=(1.0, -1.0, 1.0),

@@ -1,4 +1,4 @@
-"""``hil estimate DIR``: the service's pipeline, offline, straight from a recording's ``frames.log``.
+"""``hil estimate DIR``: the service's pipeline, offline, straight from a recording's ``frames.log``::
 
     hil estimate DIR [--scenario F] [--out D] [--mcap F] [--rrd F] [--no-mcap] [--no-rrd]
                      [--no-truth] [--quiet] [--json]

@@ -10,29 +10,30 @@ the scenario epoch (``t_s / 3600``).  The window is clipped to the data; when th
 empty the whole arc is used; either way ``window_note`` says so.
 
 Statistics (:func:`review_stats`; every ``*_km`` is km; R/A/C = radial, along-track, cross-track in the
-truth's RSW frame):
+truth's RSW frame)::
 
-=========================== ===================================================================
-``rss_mean_km``, ``rss_rms_km``, ``rss_max_km``   RSS position error in the window
-``radial_max_km`` …         max |component| in the window (``radial_rms_km`` … too)
-``window_h``                the window used ``[a, b]`` (``window_requested_h``, ``data_h`` beside it)
-``n_updates``               filter updates over the whole run (accepted + gated out)
-``n_rejected``              updates the NIS gate rejected (input rejects: ``n_input_rejects``)
-``nis_mean``                mean NIS of the accepted updates in the window; ``nis_dof`` = m
-``nis_interval_95``         95 % interval of the mean of N χ²_m values: [χ²_{Nm}(0.025), χ²_{Nm}(0.975)]/N;
-                            ``nis_consistent`` = the mean lies inside it
-``nees_mean``, ``nees_pos_mean``   mean NEES over (r, v) (χ²₆) and over r (χ²₃) in the window, with
-                            ``nees_interval_95`` / ``nees_pos_interval_95`` the same way
-``sigma_coverage_{radial,along,cross}``  fraction of window samples with |error| ≤ 3σ on that axis
-                            (a consistent Gaussian filter: 0.997)
-``time_to_5km_h``           first time after which the RSS stays below 5 km (None if it ends above)
-``first_below_5km_h``       first time the RSS is below 5 km at all (None if never)
-``acquisition_exit_h``      when the filter left acquisition mode (None: never in it / never left)
-``smooth_rss_mean_km``, ``smooth_rss_max_km``   the RTS smoother's RSS in the window, when the run
-                            has ``/smooth/error`` (``hil estimate RUN.mcap --smooth``); else None
-``mode_counts``             states per mode (acquiring, tracking, lost, reacquiring) over the run
-``n_lost``                  losses of lock the monitor declared (incl. physically impossible states)
-=========================== ===================================================================
+    =========================== ===================================================================
+    ``rss_mean_km``, ``rss_rms_km``, ``rss_max_km``   RSS position error in the window
+    ``radial_max_km`` …         max |component| in the window (``radial_rms_km`` … too)
+    ``window_h``                the window used ``[a, b]`` (``window_requested_h``, ``data_h`` beside it)
+    ``n_updates``               filter updates over the whole run (accepted + gated out)
+    ``n_rejected``              updates the NIS gate rejected (input rejects: ``n_input_rejects``)
+    ``nis_mean``                mean NIS of the accepted updates in the window; ``nis_dof`` = m
+    ``nis_interval_95``         95 % interval of the mean of N χ²_m values:
+                                [χ²_{Nm}(0.025), χ²_{Nm}(0.975)]/N; ``nis_consistent`` = the mean lies
+                                inside it
+    ``nees_mean``, ``nees_pos_mean``   mean NEES over (r, v) (χ²₆) and over r (χ²₃) in the window, with
+                                ``nees_interval_95`` / ``nees_pos_interval_95`` the same way
+    ``sigma_coverage_{radial,along,cross}``  fraction of window samples with |error| ≤ 3σ on that axis
+                                (a consistent Gaussian filter: 0.997)
+    ``time_to_5km_h``           first time after which the RSS stays below 5 km (None if it ends above)
+    ``first_below_5km_h``       first time the RSS is below 5 km at all (None if never)
+    ``acquisition_exit_h``      when the filter left acquisition mode (None: never in it / never left)
+    ``smooth_rss_mean_km``, ``smooth_rss_max_km``   the RTS smoother's RSS in the window, when the run
+                                has ``/smooth/error`` (``hil estimate RUN.mcap --smooth``); else None
+    ``mode_counts``             states per mode (acquiring, tracking, lost, reacquiring) over the run
+    ``n_lost``                  losses of lock the monitor declared (incl. physically impossible states)
+    =========================== ===================================================================
 
 ``--plot F.png`` draws RSS and R/A/C with ±3σ over the whole arc, the window shaded (matplotlib, Agg);
 ``--plot DIR`` writes every figure of :func:`plot_review` into DIR (errors, residuals, state, ground

@@ -257,6 +257,8 @@ class MagSample:
     status : Status
         Bit flags (:class:`Status`).
 
+    Notes
+    -----
     Arrays are stored as read-only float64 copies.  Equality is identity (arrays inside); compare
     with :meth:`close_to`.
     """

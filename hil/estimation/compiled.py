@@ -17,7 +17,9 @@ kernel call on arrays, with no per-step small-array numpy work between them.
   the Cholesky factor is lower triangular and these states come after the dynamic ones) are not
   integrated again: RK4 of the same input gives the same bits, so this is exact.
 * **UKF update** (:func:`_ukf_update_kernel`): redrawn sigma points, |B| (or B) of the IGRF
-  synthesis plus bias and ring current at every point, ``ŷ, P_yy, P_xy`` (eqs. 9–11).
+  synthesis plus the field-model corrections (the sparse unit-coefficient entries and the rotation's
+  synthesis of :class:`~hil.estimation.field_measurement.CorrectionTables`, contracted with the same
+  solid harmonics), bias and ring current at every point, ``ŷ, P_yy, P_xy`` (eqs. 9–11).
 * **EKF predict** (:func:`_ekf_predict_kernel`): state and variational equations by the same RK4,
   Φ and Γ assembled, ``P̄ = Φ P Φᵀ + Γ Q Γᵀ``, ``C = P Φᵀ``, Cholesky.  **EKF update**
   (:func:`_ekf_measurement_kernel`): ``h``, ``H`` (analytic field gradient, ring current),
@@ -35,8 +37,9 @@ the measurement model's own per-sample cache (vectorised ahead by cadence).
 
 Everything the compiled kernels cannot decide is left to the reference code, which stays the
 definition: a covariance that is not positive definite (the reference repair from the kernel's
-matrix), a singular RSW noise covariance, a measurement model with consider parameters (their
-closed-form field basis is numpy), the ``sigma_update = "reuse"`` variant, and any model that is not
+matrix), a singular RSW noise covariance, the EKF's measurement with field-model corrections (its
+Jacobian differences the numpy basis), a correction degree above the field model's, the
+``sigma_update = "reuse"`` variant, and any model that is not
 one of the orbit filter's own (e.g. a test's random walk).  The compiled path then gives the
 reference's result for that step.  Differences otherwise are rounding: sums in a different order
 (``tests/test_compiled_filter.py`` checks ≤ 1e-9 relative against the reference on a recording).

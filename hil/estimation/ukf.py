@@ -577,7 +577,9 @@ class UnscentedKalmanFilter(_GatedFilter):
     state_constraint:
         Optional ``f(x (n,)) -> (n,)`` applied to posterior means.
 
-    Example (a random walk observed directly)::
+    Examples
+    --------
+    A random walk observed directly::
 
         class RW:
             def propagate(self, x, w, t0, t1): return x + w

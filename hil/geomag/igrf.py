@@ -21,7 +21,7 @@ follow from V_00 = 1/ρ, W_00 = 0 by
 which uses only X, Y, Z and ρ: nothing is divided by sin θ, so the poles are ordinary points.
 The potential is V/a = Σ c_nm V_nm + s_nm W_nm with c = S_nm g, s = S_nm h, S_n0 = 1,
 S_nm = sqrt(2 (n−m)!/(n+m)!) (Schmidt → unnormalised).  Derivatives of solid harmonics are solid
-harmonics one degree up (M&G eq. 3.33 applied to a single term; f = (n−m+2)(n−m+1)):
+harmonics one degree up (M&G eq. 3.33 applied to a single term; f = (n−m+2)(n−m+1))::
 
     ∂V_n0/∂X = −V_{n+1,1},   ∂V_n0/∂Y = −W_{n+1,1},   ∂V_nm/∂Z = −(n−m+1) V_{n+1,m},
     m>0: ∂V_nm/∂X = ½[−V_{n+1,m+1} + f V_{n+1,m−1}],  ∂V_nm/∂Y = ½[−W_{n+1,m+1} − f W_{n+1,m−1}],

@@ -440,6 +440,8 @@ class CanSource:
         Frames the receive queue holds at most (default :data:`RX_BACKLOG_MAX`); beyond it new
         frames are dropped and counted (:attr:`n_dropped`).
 
+    Examples
+    --------
     Use inside a running event loop::
 
         async with CanSource(can_bus_config("virtual", "vcan0")) as src:

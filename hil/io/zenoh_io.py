@@ -287,6 +287,8 @@ def zenoh_config(listen: str | Sequence[str] | None = None, connect: str | Seque
         ``tcp/127.0.0.1:7447`` (:data:`DEFAULT_LISTEN`), ``watch`` listens nowhere and connects
         there (:data:`DEFAULT_CONNECT_WATCH`).
 
+    Notes
+    -----
     A default is applied only where the file leaves a key unset (zenoh reports unset ``mode``
     and ``scouting/multicast/enabled`` as ``null`` and unset listen endpoints as its per-mode
     default map), so a file that only adds access control keeps the loopback peer set-up.  A file
@@ -420,6 +422,8 @@ class ZenohSink:
     express : bool
         zenoh ``express`` (no batching) for the publishers; off by default (module docstring).
 
+    Notes
+    -----
     Sink methods (called by the pipeline, on its thread): :meth:`on_state`, :meth:`on_residual`,
     :meth:`on_health` publish; :meth:`on_frame`, :meth:`on_sample`, :meth:`on_reject` do nothing
     (frames and samples go to MCAP only; rejects reach zenoh through residual and health

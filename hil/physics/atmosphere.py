@@ -25,6 +25,7 @@ the bulge's own modelling error, and exactly self-consistent when both vectors u
 
 **Out of range (a choice).** M&G's reference implementation returns 0 outside 100–1000 km.  Here both ends
 are *extrapolated exponentially with the scale height of the last (first) table interval*:
+
 - above 1000 km (H ≈ 131 km for ρ_m, 151 km for ρ_M) the density keeps decaying smoothly instead of
   dropping to 0 — the paper's Table 2 runs orbits at 1000 and 1500 km, and a UKF whose sigma points
   straddle 1000 km must not see a step (a jump to zero drag would make B* unobservable on one side

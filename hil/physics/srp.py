@@ -14,7 +14,7 @@ Shadow models (``shadow=``):
 * ``"cylindrical"`` — ν = 0 when the satellite is behind the Earth (r·ŝ < 0) inside the cylinder of
   radius R⊕ along the Sun line, else 1 (M&G eq. 3.79);
 * ``"conical"`` — umbra, penumbra and (formally) annular phases from the apparent radii of the Sun
-  and the Earth seen from the satellite (M&G §3.4.2, eqs. 3.80–3.85):
+  and the Earth seen from the satellite (M&G §3.4.2, eqs. 3.80–3.85)::
 
       a = asin(R⊙/|r⊙ − r|),  b = asin(R⊕/|r|),  c = acos(−r·(r⊙ − r)/(|r| |r⊙ − r|))
       c ≥ a + b  → ν = 1;    c ≤ b − a → ν = 0 (umbra);    c ≤ a − b → ν = 1 − b²/a² (annular)

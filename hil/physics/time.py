@@ -272,6 +272,8 @@ class Timescale:
     ----------
     eop : an :class:`EarthOrientation` (:class:`ConstantEOP`, :class:`IERSEOP`).
 
+    Notes
+    -----
     All constructors broadcast numpy-style and return a :class:`Time` of the broadcast shape
     (a 0-d shape for scalars).
     """
