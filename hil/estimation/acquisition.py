@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from hil.errors import EstimationError
 from hil.estimation.batch import BatchSample, BatchSolution, batch_fit
 from hil.estimation.gating import REASON_STEP, GateConfig
 from hil.estimation.lock import LockMonitor, physically_possible
@@ -339,7 +340,7 @@ class ModeController:
         try:
             x = self.bundle.process.propagate(np.asarray(st.x)[None, :], np.zeros((1, self.layout.q)),
                                               st.t_s, float(t_s))[0]
-        except (ArithmeticError, ValueError, RuntimeError):
+        except (EstimationError, ArithmeticError, ValueError):
             return None
         return x if np.isfinite(x).all() else None
 

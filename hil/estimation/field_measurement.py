@@ -87,25 +87,12 @@ _PREP_AHEAD = 100
 
 @njit(cache=True)
 def _predict_batch(r_j2000, m, c, b3, cb, nmax, want_vector):  # pragma: no cover - compiled
-    """u = C B_ITRF(M r) + b for N points (r (N, 3), b3 (N, 3)) → (N, 3) if want_vector else |u| (N, 1)."""
+    """u = C B_ITRF(M r) + b for N points (r (N, 3), b3 (N, 3)) → (N, 3) if want_vector else |u| (N, 1):
+    :func:`_predict_batch_corrected` without corrections (no terms added, the same operations)."""
     n = r_j2000.shape[0]
-    out = np.empty((n, 3 if want_vector else 1))
-    work = np.empty((2, nmax + 2, nmax + 2))
-    bi = np.empty(3)
-    for k in range(n):
-        x = m[0, 0] * r_j2000[k, 0] + m[0, 1] * r_j2000[k, 1] + m[0, 2] * r_j2000[k, 2]
-        y = m[1, 0] * r_j2000[k, 0] + m[1, 1] * r_j2000[k, 1] + m[1, 2] * r_j2000[k, 2]
-        z = m[2, 0] * r_j2000[k, 0] + m[2, 1] * r_j2000[k, 1] + m[2, 2] * r_j2000[k, 2]
-        field_at_point(x, y, z, cb, nmax, work, bi)
-        s = 0.0
-        for i in range(3):
-            u = c[i, 0] * bi[0] + c[i, 1] * bi[1] + c[i, 2] * bi[2] + b3[k, i]
-            if want_vector:
-                out[k, i] = u
-            s += u * u
-        if not want_vector:
-            out[k, 0] = math.sqrt(s)
-    return out
+    none = np.empty(0, dtype=np.int64)
+    return _predict_batch_corrected(r_j2000, m, c, b3, cb, nmax, np.empty((n, 0)), none, none, none, none,
+                                    none, np.empty(0), np.zeros((3, 2, 1, 1)), np.zeros(n), want_vector)
 
 
 @njit(cache=True, inline="always")
