@@ -290,14 +290,15 @@ class ModeController:
     def _lifted(self, st: FilterState) -> FilterState | None:
         """``st`` with its position moved radially to the nominal orbit radius and its velocity turned
         perpendicular to it at the circular speed there (a possible orbit near the impossible one), its
-        covariance kept; None when the position has no direction (not finite or zero)."""
+        covariance kept; None when the position has no direction (not finite or zero) or P is not finite."""
         a = self._a_nominal_m
         if a is None:
             return None
+        P = np.asarray(st.P)
         x = np.array(st.x, dtype=np.float64)
         r, v = x[self._rs], x[self._vs]
         rn = float(np.linalg.norm(r))
-        if not (math.isfinite(rn) and rn > 0.0 and np.isfinite(v).all()):
+        if not (math.isfinite(rn) and rn > 0.0 and np.isfinite(v).all() and np.isfinite(P).all()):
             return None
         u = r / rn
         vt = v - float(v @ u) * u
@@ -305,9 +306,6 @@ class ModeController:
             vt = np.cross(u, np.array([0.0, 0.0, 1.0]) if abs(u[2]) < 0.9 else np.array([1.0, 0.0, 0.0]))
         x[self._rs] = u * a
         x[self._vs] = vt / float(np.linalg.norm(vt)) * (2.0 * math.pi * a / self.period_s)
-        P = np.asarray(st.P)
-        if not np.isfinite(P).all():
-            return None
         return FilterState(st.t_s, x, P, st.n_updates, st.n_rejected, 0, st.step_detector)
 
     def _coast(self, t_s: float, st: FilterState) -> FilterState | None:
@@ -318,22 +316,22 @@ class ModeController:
         t_good, x_good, P_good = self._good
         if not t_s > t_good:
             return None
-        good = FilterState(t_good, np.asarray(x_good), np.asarray(P_good), st.n_updates, st.n_rejected, 0,
-                           st.step_detector)
-        x = self._propagated(good, t_s)
-        if x is not None and physically_possible(x, good.P, self._rs):
-            return FilterState(float(t_s), x, good.P, st.n_updates, st.n_rejected, 0, st.step_detector)
-        if x is not None:
-            lifted = self._lifted(FilterState(float(t_s), x, good.P, st.n_updates, st.n_rejected, 0,
-                                              st.step_detector))
+
+        def state(t: float, x: FloatArray) -> FilterState:
+            return FilterState(float(t), x, P_good, st.n_updates, st.n_rejected, 0, st.step_detector)
+
+        x = self._propagated(state(t_good, np.asarray(x_good)), t_s)
+        if x is None:
+            base = self._lifted(state(t_good, np.asarray(x_good)))
+            x = None if base is None else self._propagated(base, t_s)
+            out = None if x is None else state(t_s, x)
+        elif physically_possible(x, P_good, self._rs):
+            return state(t_s, x)
         else:
-            base = self._lifted(good)
-            xl = None if base is None else self._propagated(base, t_s)
-            lifted = None if xl is None else FilterState(float(t_s), xl, good.P, st.n_updates, st.n_rejected,
-                                                         0, st.step_detector)
-        if lifted is None or not physically_possible(np.asarray(lifted.x), good.P, self._rs):
+            out = self._lifted(state(t_s, x))
+        if out is None or not physically_possible(np.asarray(out.x), P_good, self._rs):
             return None
-        return lifted
+        return out
 
     def _propagated(self, st: FilterState, t_s: float) -> FloatArray | None:
         """``st``'s mean propagated to ``t_s`` without process noise, or None if not finite."""

@@ -71,7 +71,7 @@ from hil.geomag.igrf import (
     prepare_field,
     prepare_synthesis,
 )
-from hil.geomag.low_degree import _unit_prepared, unit_coefficient_fields_itrf_nT
+from hil.geomag.low_degree import unit_coefficient_entries, unit_coefficient_fields_itrf_nT
 from hil.physics.forces import Environment
 from hil.physics.time import Time
 
@@ -137,9 +137,9 @@ def _predict_batch_corrected(r_j2000, m, c, b3, cb, nmax, xc, ent_k, ent_j, ent_
 class CorrectionTables:
     """The field-model corrections in the form the compiled kernels contract with the solid harmonics.
 
-    A unit Gauss coefficient of degree n has synthesis coefficients (:func:`hil.geomag.igrf.prepare_field`)
-    on a handful of the harmonics V, W of degree n + 1 only, so the K unit fields are held as their
-    nonzero entries: entry e adds ``c[k_e] · v_e · {V, W}[j_e][n_e, m_e]`` to component ``i_e`` (ITRF).
+    The K unit fields are held as their nonzero synthesis entries
+    (:func:`hil.geomag.low_degree.unit_coefficient_entries`): entry e adds
+    ``c[k_e] · v_e · {V, W}[j_e][n_e, m_e]`` to component ``i_e`` (ITRF).
     The rotation's field (per µrad) is a full synthesis ``cb_rot`` (3, 2, nmax+2, nmax+2), zero without
     a rotation state.  ``n_coef`` corrections start at state index ``start``; the rotation, if any, is
     at ``i_rot`` (−1 without)."""
@@ -151,14 +151,12 @@ class CorrectionTables:
         self.start = int(start)
         self.n_coef = degree * (degree + 2)
         self.i_rot = self.start + self.n_coef if rotation is not None else -1
-        ent: list[tuple[int, int, int, int, int, float]] = []
         if degree:
-            cbs = _unit_prepared(degree)
-            for k, i, j, n, m in zip(*np.nonzero(cbs), strict=True):
-                ent.append((int(k), int(j), int(i), int(n), int(m), float(cbs[k, i, j, n, m])))
-        cols = list(zip(*ent, strict=True)) if ent else [()] * 6
-        self.k, self.j, self.i, self.n, self.m = (np.array(c, dtype=np.int64) for c in cols[:5])
-        self.v = np.array(cols[5], dtype=np.float64)
+            self.k, self.j, self.i, self.n, self.m, self.v = unit_coefficient_entries(degree)
+        else:
+            none = np.empty(0, dtype=np.int64)
+            self.k = self.j = self.i = self.n = self.m = none
+            self.v = np.empty(0)
         self.cb_rot = (prepare_field(rotation[0], rotation[1], nmax) if rotation is not None
                        else np.zeros((3, 2, nmax + 2, nmax + 2)))
 

@@ -38,7 +38,7 @@ from hil.geomag.igrf import contract, prepare_field, solid_harmonics
 from hil.physics.constants import IGRF_REFERENCE_RADIUS_M
 
 __all__ = ["COEFFICIENT_LABELS", "MAX_DEGREE", "coefficient_index", "coefficient_labels", "n_coefficients",
-           "unit_coefficient_fields_itrf_nT"]
+           "unit_coefficient_entries", "unit_coefficient_fields_itrf_nT"]
 
 #: Highest degree of the basis (degrees 1–3 in closed form, above by the general synthesis).
 MAX_DEGREE = 6
@@ -161,6 +161,19 @@ def _unit_prepared(degree: int) -> NDArray[np.float64]:
         out[j] = prepare_field(g, h, degree)
     out.setflags(write=False)
     return out
+
+
+def unit_coefficient_entries(degree: int) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64],
+                                                  NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:
+    """The synthesis coefficients (:func:`hil.geomag.igrf.prepare_field`) of the unit Gauss coefficients of
+    degrees 1..``degree`` as their nonzero entries ``(k, j, i, n, m, v)``: coefficient ``k`` (basis order)
+    adds ``v · {V, W}[j][n, m]`` to the ITRF component ``i`` of its field, V, W the solid harmonics of
+    :func:`hil.geomag.igrf.solid_harmonics`.  A unit coefficient of degree n touches only a handful of the
+    harmonics of degree n + 1, so this is the cheap form for many points."""
+    cbs = _unit_prepared(int(degree))
+    k, i, j, n, m = np.nonzero(cbs)
+    as_int = [np.ascontiguousarray(a, dtype=np.int64) for a in (k, j, i, n, m)]
+    return as_int[0], as_int[1], as_int[2], as_int[3], as_int[4], np.ascontiguousarray(cbs[k, i, j, n, m])
 
 
 @njit(cache=True)
