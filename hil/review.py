@@ -308,14 +308,97 @@ def plot_errors(path: str | Path, out_png: str | Path,
     axes[1].legend(loc="upper right", fontsize=8)
     for ax in axes:
         ax.axvspan(lo, hi, color="0.9", zorder=0)
-        ax.grid(True, lw=0.3)
     axes[-1].set_xlabel("time since epoch (h)")
     axes[0].set_title(f"{Path(path).name}: estimate − truth (window {lo:g}–{hi:g} h shaded)")
+    return _save(fig, axes, Path(out_png))
+
+
+def _save(fig: Any, axes: Any, path: Path) -> Path:
+    """Grid on every axis, tight layout, write ``path`` at 110 dpi and close the figure."""
+    import matplotlib.pyplot as plt
+
+    for ax in axes:
+        ax.grid(True, lw=0.3)
     fig.tight_layout()
-    out = Path(out_png)
-    fig.savefig(out, dpi=110)
+    fig.savefig(path, dpi=110)
     plt.close(fig)
-    return out
+    return path
+
+
+def _plot_residuals(resid: list[dict[str, Any]], path: Path) -> Path:
+    """NIS (accepted, rejected) and the innovation components against time."""
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    t = np.array([m["t_s"] for m in resid]) / 3600.0
+    acc = np.array([bool(m["accepted"]) for m in resid])
+    nis = np.array([_nan(m["nis"]) for m in resid])
+    nu = np.array([[_nan(v) for v in m["innovation"]] for m in resid])
+    fig, axes = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    axes[0].plot(t[acc], nis[acc], "C2.", ms=1.5, label="accepted")
+    axes[0].plot(t[~acc], nis[~acc], "C3x", ms=4, label="rejected")
+    axes[0].set_ylabel("NIS")
+    axes[0].legend(loc="upper right", fontsize=8)
+    for i in range(nu.shape[1]):
+        axes[1].plot(t[acc], nu[acc, i], lw=0.6, label=f"ν_{'xyz'[i]}" if nu.shape[1] == 3 else f"ν_{i}")
+    axes[1].set_ylabel("innovation (nT)")
+    axes[1].legend(loc="upper right", fontsize=8)
+    axes[1].set_xlabel("time since epoch (h)")
+    return _save(fig, axes, path)
+
+
+def _plot_state(states: list[dict[str, Any]], path: Path) -> Path:
+    """σ position (acquisition shaded), B* and the bias states against time."""
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    t = np.array([m["t_s"] for m in states]) / 3600.0
+    fig, axes = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
+    axes[0].semilogy(t, [m["sigma_pos_m"] / 1000.0 for m in states], "C2-", lw=0.8)
+    axes[0].set_ylabel("σ position (km)")
+    acq = np.array([bool(m["acquisition"]) for m in states])
+    if acq.any():
+        axes[0].fill_between(t, 0, 1, where=acq, color="orange", alpha=0.2,
+                             transform=axes[0].get_xaxis_transform(), label="acquiring")
+        axes[0].legend(loc="upper right", fontsize=8)
+    axes[1].plot(t, [_nan(m["bstar_m2_kg"]) for m in states], "C8-", lw=0.8)
+    axes[1].set_ylabel("B* (m²/kg)")
+    bias = np.array([m["bias_nT"] for m in states], dtype=float)
+    for i in range(bias.shape[1] if bias.ndim == 2 else 0):
+        axes[2].plot(t, bias[:, i], lw=0.8, label="xyz"[i] if bias.shape[1] == 3 else str(i))
+    if bias.ndim == 2 and bias.shape[1]:
+        axes[2].legend(loc="upper right", fontsize=8)
+    else:
+        axes[2].text(0.5, 0.5, "no bias in this filter's state", transform=axes[2].transAxes,
+                     ha="center", va="center", color="0.4")
+    axes[2].set_ylabel("bias (nT)")
+    axes[2].set_xlabel("time since epoch (h)")
+    return _save(fig, axes, path)
+
+
+def _plot_ground_track(truth: list[dict[str, Any]], states: list[dict[str, Any]], path: Path) -> Path:
+    """Sub-satellite points (geodetic latitude, longitude) of the truth and the estimate."""
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from hil.io.geo import subsatellite_points
+
+    fig, ax = plt.subplots(figsize=(9, 4.8))
+    for msgs, style, label in ((truth, "C2.", "truth"), (states, "C0.", "estimate")):
+        if not msgs:
+            continue
+        tu = np.array([m["timestamp"]["sec"] + m["timestamp"]["nsec"] * 1e-9 for m in msgs])
+        lat, lon, _ = subsatellite_points(tu, np.array([m["r_j2000_m"] for m in msgs]))
+        ax.plot(lon, lat, style, ms=0.8 if label == "estimate" else 1.6, label=label)
+    ax.set_xlim(-180, 180)
+    ax.set_ylim(-90, 90)
+    ax.set_xticks(range(-180, 181, 30))
+    ax.set_yticks(range(-90, 91, 30))
+    ax.set_xlabel("longitude (°)")
+    ax.set_ylabel("latitude (°)")
+    ax.set_title("ground track (sub-satellite points)")
+    ax.legend(loc="upper right", fontsize=8, markerscale=6)
+    return _save(fig, [ax], path)
 
 
 def plot_review(path: str | Path, out_dir: str | Path,
@@ -327,10 +410,7 @@ def plot_review(path: str | Path, out_dir: str | Path,
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
 
-    from hil.io.geo import subsatellite_points
     from hil.io.mcap_sink import read_mcap
 
     out = Path(out_dir)
@@ -346,76 +426,12 @@ def plot_review(path: str | Path, out_dir: str | Path,
         pass  # no truth: no error figure
     resid = topics.get("/estimate/residual") or []
     if resid:
-        t = np.array([m["t_s"] for m in resid]) / 3600.0
-        acc = np.array([bool(m["accepted"]) for m in resid])
-        nis = np.array([_nan(m["nis"]) for m in resid])
-        nu = np.array([[_nan(v) for v in m["innovation"]] for m in resid])
-        fig, axes = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
-        axes[0].plot(t[acc], nis[acc], "C2.", ms=1.5, label="accepted")
-        axes[0].plot(t[~acc], nis[~acc], "C3x", ms=4, label="rejected")
-        axes[0].set_ylabel("NIS")
-        axes[0].legend(loc="upper right", fontsize=8)
-        for i in range(nu.shape[1]):
-            axes[1].plot(t[acc], nu[acc, i], lw=0.6, label=f"ν_{'xyz'[i]}" if nu.shape[1] == 3 else f"ν_{i}")
-        axes[1].set_ylabel("innovation (nT)")
-        axes[1].legend(loc="upper right", fontsize=8)
-        axes[1].set_xlabel("time since epoch (h)")
-        for ax in axes:
-            ax.grid(True, lw=0.3)
-        fig.tight_layout()
-        figs["residuals"] = out / "residuals.png"
-        fig.savefig(figs["residuals"], dpi=110)
-        plt.close(fig)
+        figs["residuals"] = _plot_residuals(resid, out / "residuals.png")
     states = topics.get("/estimate/state") or []
     if states:
-        t = np.array([m["t_s"] for m in states]) / 3600.0
-        fig, axes = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
-        axes[0].semilogy(t, [m["sigma_pos_m"] / 1000.0 for m in states], "C2-", lw=0.8)
-        axes[0].set_ylabel("σ position (km)")
-        acq = np.array([bool(m["acquisition"]) for m in states])
-        if acq.any():
-            axes[0].fill_between(t, 0, 1, where=acq, color="orange", alpha=0.2,
-                                 transform=axes[0].get_xaxis_transform(), label="acquiring")
-            axes[0].legend(loc="upper right", fontsize=8)
-        axes[1].plot(t, [_nan(m["bstar_m2_kg"]) for m in states], "C8-", lw=0.8)
-        axes[1].set_ylabel("B* (m²/kg)")
-        bias = np.array([m["bias_nT"] for m in states], dtype=float)
-        for i in range(bias.shape[1] if bias.ndim == 2 else 0):
-            axes[2].plot(t, bias[:, i], lw=0.8, label="xyz"[i] if bias.shape[1] == 3 else str(i))
-        if bias.ndim == 2 and bias.shape[1]:
-            axes[2].legend(loc="upper right", fontsize=8)
-        else:
-            axes[2].text(0.5, 0.5, "no bias in this filter's state", transform=axes[2].transAxes,
-                         ha="center", va="center", color="0.4")
-        axes[2].set_ylabel("bias (nT)")
-        axes[2].set_xlabel("time since epoch (h)")
-        for ax in axes:
-            ax.grid(True, lw=0.3)
-        fig.tight_layout()
-        figs["state"] = out / "state.png"
-        fig.savefig(figs["state"], dpi=110)
-        plt.close(fig)
-        fig, ax = plt.subplots(figsize=(9, 4.8))
-        tracks = ((topics.get("/truth/state") or [], "C2.", "truth"), (states, "C0.", "estimate"))
-        for msgs, style, label in tracks:
-            if not msgs:
-                continue
-            tu = np.array([m["timestamp"]["sec"] + m["timestamp"]["nsec"] * 1e-9 for m in msgs])
-            lat, lon, _ = subsatellite_points(tu, np.array([m["r_j2000_m"] for m in msgs]))
-            ax.plot(lon, lat, style, ms=0.8 if label == "estimate" else 1.6, label=label)
-        ax.set_xlim(-180, 180)
-        ax.set_ylim(-90, 90)
-        ax.set_xticks(range(-180, 181, 30))
-        ax.set_yticks(range(-90, 91, 30))
-        ax.set_xlabel("longitude (°)")
-        ax.set_ylabel("latitude (°)")
-        ax.set_title("ground track (sub-satellite points)")
-        ax.grid(True, lw=0.3)
-        ax.legend(loc="upper right", fontsize=8, markerscale=6)
-        fig.tight_layout()
-        figs["ground_track"] = out / "ground_track.png"
-        fig.savefig(figs["ground_track"], dpi=110)
-        plt.close(fig)
+        figs["state"] = _plot_state(states, out / "state.png")
+        figs["ground_track"] = _plot_ground_track(topics.get("/truth/state") or [], states,
+                                                  out / "ground_track.png")
     return figs
 
 
