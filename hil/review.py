@@ -192,8 +192,25 @@ def review_stats(path: str | Path, window_h: tuple[float, float] = DEFAULT_WINDO
     lo, hi, note = _window(t_axis, window_h)
     out.update({"window_h": [lo, hi], "window_requested_h": [float(window_h[0]), float(window_h[1])],
                 "window_note": note, "data_h": [float(t_axis.min()), float(t_axis.max())]})
-    # ----- residuals
-    n_upd = len(resid)
+    out.update(_residual_stats(resid, topics.get("/mag/reject") or [], lo, hi))
+    out["acquisition_exit_h"] = _acquisition_exit_h(health)
+    out.update(_smoother_stats(topics.get("/smooth/error") or [], lo, hi))
+    out.update(_mode_stats(health))
+    out.update(_error_stats(track, lo, hi))
+    return out
+
+
+def _count(items: list[str]) -> dict[str, int]:
+    d: dict[str, int] = {}
+    for k in items:
+        d[k] = d.get(k, 0) + 1
+    return d
+
+def _residual_stats(resid: list[dict[str, Any]], rejects: list[dict[str, Any]], lo: float,
+                    hi: float) -> dict[str, Any]:
+    """Update counts, gate and input rejections, and the window's mean NIS with its 95 % interval."""
+    import numpy as np
+
     acc = np.array([bool(m["accepted"]) for m in resid], dtype=bool)
     t_r = np.array([m["t_s"] / 3600.0 for m in resid])
     nis = np.array([_nan(m["nis"]) for m in resid])
@@ -202,41 +219,56 @@ def review_stats(path: str | Path, window_h: tuple[float, float] = DEFAULT_WINDO
     sel = in_w & acc & np.isfinite(nis)
     nis_mean = float(nis[sel].mean()) if sel.any() else math.nan
     interval = _chi2_mean_interval(int(sel.sum()), dof) if dof else None
-    out.update({
-        "n_updates": n_upd, "n_accepted": int(acc.sum()), "n_rejected": int((~acc).sum()),
+    return {
+        "n_updates": len(resid), "n_accepted": int(acc.sum()), "n_rejected": int((~acc).sum()),
         "n_rejected_window": int((in_w & ~acc).sum()),
         "gate_reject_reasons": _count([m["reason"] for m in resid if not m["accepted"]]),
-        "n_input_rejects": len(topics.get("/mag/reject") or []),
-        "input_reject_reasons": _count([m["reason"] for m in topics.get("/mag/reject") or []]),
+        "n_input_rejects": len(rejects),
+        "input_reject_reasons": _count([m["reason"] for m in rejects]),
         "nis_mean": _f(nis_mean), "nis_dof": dof, "nis_n": int(sel.sum()), "nis_interval_95": interval,
         "nis_consistent": None if interval is None or not math.isfinite(nis_mean)
         else bool(interval[0] <= nis_mean <= interval[1]),
-    })
-    # ----- acquisition
-    exit_h = None
+    }
+
+
+def _acquisition_exit_h(health: list[dict[str, Any]]) -> float | None:
+    """Time of the first mode transition a health record reports, h since the epoch."""
     for h in health:
         if h.get("transitions"):
-            exit_h = float(h["transitions"][0]["t_s"]) / 3600.0
-            break
-    out["acquisition_exit_h"] = exit_h
-    # ----- the RTS smoother's track (``hil estimate RUN.mcap --smooth``)
-    sm = topics.get("/smooth/error") or []
+            return float(h["transitions"][0]["t_s"]) / 3600.0
+    return None
+
+
+def _smoother_stats(sm: list[dict[str, Any]], lo: float, hi: float) -> dict[str, Any]:
+    """The RTS smoother's track (``hil estimate RUN.mcap --smooth``) over the window."""
+    import numpy as np
+
     t_sm = np.array([m["t_s"] / 3600.0 for m in sm])
     w_sm = (t_sm >= lo) & (t_sm <= hi) if sm else np.zeros(0, dtype=bool)
     rss_sm = np.array([m["rss_km"] for m in sm])[w_sm] if sm else np.zeros(0)
-    out.update({"smooth_n_window": int(rss_sm.size),
-                "smooth_rss_mean_km": float(rss_sm.mean()) if rss_sm.size else None,
-                "smooth_rss_max_km": float(rss_sm.max()) if rss_sm.size else None})
-    # ----- modes (hil.estimation.lock): counts of states per mode, losses
+    return {"smooth_n_window": int(rss_sm.size),
+            "smooth_rss_mean_km": float(rss_sm.mean()) if rss_sm.size else None,
+            "smooth_rss_max_km": float(rss_sm.max()) if rss_sm.size else None}
+
+
+def _mode_stats(health: list[dict[str, Any]]) -> dict[str, Any]:
+    """States per mode (hil.estimation.lock) and the number of losses, from the last health record."""
     last = health[-1] if health else {}
-    out["mode_counts"] = dict(last.get("mode_counts") or {})
-    out["n_lost"] = int((last.get("counters") or {}).get("mode_lost", 0)
-                        + (last.get("counters") or {}).get("mode_impossible_state", 0))
-    # ----- errors
-    keys_km = ("rss_mean_km", "rss_rms_km", "rss_max_km", "radial_max_km", "along_max_km", "cross_max_km",
-               "radial_rms_km", "along_rms_km", "cross_rms_km")
+    counters = last.get("counters") or {}
+    return {"mode_counts": dict(last.get("mode_counts") or {}),
+            "n_lost": int(counters.get("mode_lost", 0) + counters.get("mode_impossible_state", 0))}
+
+
+_ERROR_KEYS_KM = ("rss_mean_km", "rss_rms_km", "rss_max_km", "radial_max_km", "along_max_km", "cross_max_km",
+                  "radial_rms_km", "along_rms_km", "cross_rms_km")
+
+
+def _error_stats(track: ErrorTrack | None, lo: float, hi: float) -> dict[str, Any]:
+    """RSS and R/A/C errors, 3σ coverage and NEES over the window (all None without a truth)."""
+    import numpy as np
+
     if track is None or not len(track):
-        out.update(dict.fromkeys(keys_km))
+        out: dict[str, Any] = dict.fromkeys(_ERROR_KEYS_KM)
         out.update({"n_window": 0, "time_to_5km_h": None, "first_below_5km_h": None, "error_source": None,
                     "final_rss_km": None,
                     "nees_mean": None, "nees_pos_mean": None, "nees_interval_95": None,
@@ -252,7 +284,7 @@ def review_stats(path: str | Path, window_h: tuple[float, float] = DEFAULT_WINDO
     neesp_w = track.nees_pos[w][np.isfinite(track.nees_pos[w])]
     t5 = time_below_h(track.t_h, track.rss_km, ACQUIRED_KM)
     below = np.flatnonzero(np.asarray(track.rss_km, dtype=float) < ACQUIRED_KM)
-    out.update({
+    return {
         "first_below_5km_h": float(track.t_h[below[0]]) if below.size else None,
         "error_source": track.source, "n_window": int(w.sum()),
         "rss_mean_km": float(rss.mean()), "rss_rms_km": float(np.sqrt(np.mean(rss**2))),
@@ -269,15 +301,8 @@ def review_stats(path: str | Path, window_h: tuple[float, float] = DEFAULT_WINDO
         "nees_interval_95": _chi2_mean_interval(int(nees_w.size), 6),
         "nees_pos_interval_95": _chi2_mean_interval(int(neesp_w.size), 3),
         "time_to_5km_h": t5, "final_rss_km": float(track.rss_km[-1]),
-    })
-    return out
+    }
 
-
-def _count(items: list[str]) -> dict[str, int]:
-    d: dict[str, int] = {}
-    for k in items:
-        d[k] = d.get(k, 0) + 1
-    return d
 
 
 def plot_errors(path: str | Path, out_png: str | Path,
