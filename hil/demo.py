@@ -52,6 +52,7 @@ from pathlib import Path
 from types import FrameType
 from typing import IO, Any, TextIO
 
+from hil.can.candump import log_times, truncate_log
 from hil.errors import ConfigError, HilError, TransportError
 
 __all__ = ["DEFAULT_RECORDING", "TARGET_FRAMES_PER_S", "DemoResult", "auto_speed", "demo", "free_tcp_port",
@@ -98,51 +99,13 @@ def private_group(rng: random.Random | None = None) -> str:
     return f"{_GROUP_PREFIX}:{r.getrandbits(16):04x}:{r.getrandbits(16):04x}"
 
 
-def _log_times(path: Path) -> tuple[float, float, int]:
-    """First and last timestamp [s] and the number of frames of a ``candump -L`` file."""
-    first = last = math.nan
-    n = 0
-    with open(path, "rb") as fh:
-        for line in fh:
-            if not line.startswith(b"("):
-                continue
-            t = float(line[1:line.index(b")")])
-            if n == 0:
-                first = t
-            last = t
-            n += 1
-    return first, last, n
-
-
 def auto_speed(frames_log: Path, frames_per_s: float = TARGET_FRAMES_PER_S) -> float:
     """The replay speed that sends ``frames_per_s`` on average: ``frames_per_s · (t_last − t_first)/(n − 1)``
     (``t`` the log's timestamps, ``n`` its frames)."""
-    t0, t1, n = _log_times(frames_log)
+    t0, t1, n = log_times(frames_log)
     if n < 2 or not t1 > t0:
         return 1.0
     return frames_per_s * (t1 - t0) / (n - 1)
-
-
-def truncate_log(src: Path, dst: Path, duration_h: float) -> int:
-    """Copy the samples of ``src`` that begin within ``duration_h`` of its first frame to ``dst``.
-
-    A sample begins at a MAG_TIME frame (ID 0x101); the cut is before the first MAG_TIME frame later
-    than the limit, so whole samples are kept.  Lines are copied byte for byte.  Returns the frames kept.
-    """
-    limit = None
-    n = 0
-    with open(src, "rb") as fi, open(dst, "wb") as fo:
-        for line in fi:
-            if not line.startswith(b"("):
-                continue
-            t = float(line[1:line.index(b")")])
-            if limit is None:
-                limit = t + duration_h * 3600.0
-            if t > limit and b" 101#" in line:
-                break
-            fo.write(line)
-            n += 1
-    return n
 
 
 def _pct(values: Sequence[float], q: float) -> float | None:
@@ -305,6 +268,98 @@ class DemoResult:
 # ------------------------------------------------------------------------------------ the run
 
 
+@dataclass
+class _Bus:
+    """The CAN bus the service and the player share: python-can interface, channel, UDP port."""
+
+    interface: str
+    channel: str | None
+    port: int | None
+    serve_args: list[str]
+    play_env: dict[str, str]
+
+    def describe(self) -> str:
+        port = f" port {self.port}" if self.port is not None else ""
+        return f"{self.interface} {self.channel or ''}{port}"
+
+
+def _bus(interface: str | None, channel: str | None, out: Path) -> _Bus:
+    """The bus to replay over: the given interface, or vcan0 where SocketCAN works, else a private
+    UDP-multicast group on a free port (written to ``out/can.ini`` for the service)."""
+    if interface is None:
+        from hil.vcan import default_can_interface
+
+        interface, default_ch = default_can_interface()
+        if channel is None and interface == "socketcan":
+            channel = default_ch
+    if interface == "udp_multicast":
+        channel = channel or private_group()
+        port = free_udp_port()
+        ini = out / "can.ini"
+        ini.write_text(f"[default]\ninterface = udp_multicast\nchannel = {channel}\nport = {port}\n")
+        play_env = {"CAN_CONFIG": json.dumps({"port": port})}  # firmware-sim play has no --port flag
+        return _Bus(interface, channel, port, ["--can-config", str(ini)], play_env)
+    serve_args = ["--interface", interface] + (["--channel", channel] if channel else [])
+    return _Bus(interface, channel, None, serve_args, {})
+
+
+def _check_recording(rec: Path, duration_h: float | None, speed: float | None) -> None:
+    for name in ("frames.log", "scenario.toml"):
+        if not (rec / name).is_file():
+            raise ConfigError(f"recording {rec}: no {name} (a directory written by `firmware-sim generate`)",
+                              key="recording")
+    if duration_h is not None and not duration_h > 0:
+        raise ConfigError(f"--duration-h must be > 0, got {duration_h}", key="duration_h")
+    if speed is not None and not speed > 0:
+        raise ConfigError(f"--speed must be > 0, got {speed}", key="speed")
+
+
+def _wait_ready(service: _Child, watcher: Any, timeout_s: float) -> None:
+    """Block until the service answers on zenoh; TransportError when it exits or times out first."""
+    deadline = time.monotonic() + timeout_s
+    while not watcher.wait_alive(0.25):
+        if not service.running():
+            raise TransportError(f"hil serve exited ({service.proc.returncode}) before it was ready; "
+                                 f"{service.log_path}:\n{service.tail()}")
+        if time.monotonic() > deadline:
+            raise TransportError(f"hil serve not ready within {timeout_s:g} s; "
+                                 f"{service.log_path}:\n{service.tail()}")
+
+
+def _replay(player: _Child, board: _Board, bar: _Bar, budget_s: float) -> None:
+    """Wait for the player to finish, drawing progress; TransportError when it fails or overruns."""
+    t_play = time.monotonic()
+    while player.running():
+        bar.draw(board, "replaying")
+        if time.monotonic() - t_play > budget_s:
+            raise TransportError(f"firmware-sim play did not finish within {budget_s:.0f} s")
+        time.sleep(0.2)
+    if player.proc.returncode != 0:
+        raise TransportError(f"firmware-sim play exited {player.proc.returncode}; {player.log_path}:\n"
+                             f"{player.tail()}")
+    player.stop()
+
+
+def _finish(service: _Child, board: _Board, bar: _Bar, problems: list[str]) -> None:
+    """Let the service work off its backlog and stop by itself (idle exit).
+
+    Frames wait in its receive queue when the replay outruns the filter: wait while states keep coming,
+    give up after 60 s without one and stop it with SIGINT (it then finishes its files)."""
+    t_progress, n_seen = time.monotonic(), board.n_states
+    while service.running():
+        bar.draw(board, "finishing")
+        if board.n_states != n_seen:
+            t_progress, n_seen = time.monotonic(), board.n_states
+        if time.monotonic() - t_progress > 60.0 + IDLE_EXIT_S:
+            problems.append("the service did not stop by itself after the replay; stopped with SIGINT")
+            break
+        time.sleep(0.2)
+    rc = service.stop(signal.SIGINT, grace_s=30.0)
+    bar.draw(board, "done", final=True)
+    if rc != 0:
+        raise TransportError(f"hil serve exited {rc}; {service.log_path}:\n{service.tail()}")
+
+
 def demo(recording: Path = DEFAULT_RECORDING, *, out_dir: Path | None = None, speed: float | None = None,
          duration_h: float | None = None, interface: str | None = None, channel: str | None = None,
          ready_timeout_s: float = READY_TIMEOUT_S, quiet: bool = False,
@@ -317,14 +372,7 @@ def demo(recording: Path = DEFAULT_RECORDING, *, out_dir: Path | None = None, sp
     w0 = time.monotonic()
     err = stream if stream is not None else sys.stderr
     rec = Path(recording)
-    for name in ("frames.log", "scenario.toml"):
-        if not (rec / name).is_file():
-            raise ConfigError(f"recording {rec}: no {name} (a directory written by `firmware-sim generate`)",
-                              key="recording")
-    if duration_h is not None and not duration_h > 0:
-        raise ConfigError(f"--duration-h must be > 0, got {duration_h}", key="duration_h")
-    if speed is not None and not speed > 0:
-        raise ConfigError(f"--speed must be > 0, got {speed}", key="speed")
+    _check_recording(rec, duration_h, speed)
     scenario = load_scenario(rec / "scenario.toml")
     stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
     out = Path(out_dir) if out_dir is not None else Path("runs") / f"demo-{stamp}"
@@ -333,45 +381,28 @@ def demo(recording: Path = DEFAULT_RECORDING, *, out_dir: Path | None = None, sp
     if duration_h is not None:
         frames = out / "frames.log"
         truncate_log(rec / "frames.log", frames, duration_h)
-    t_first, t_last, n_frames = _log_times(frames)
+    t_first, t_last, n_frames = log_times(frames)
     if n_frames == 0:
         raise ConfigError(f"{frames}: no frames", key="recording")
     samples_expected = n_frames // 5
     replay_speed = speed if speed is not None else auto_speed(frames)
-    # --- the bus
-    if interface is None:
-        from hil.vcan import default_can_interface
-
-        interface, default_ch = default_can_interface()
-        if channel is None and interface == "socketcan":
-            channel = default_ch
-    port: int | None = None
-    serve_bus: list[str]
-    play_env: dict[str, str] = {}
-    if interface == "udp_multicast":
-        channel = channel or private_group()
-        port = free_udp_port()
-        ini = out / "can.ini"
-        ini.write_text(f"[default]\ninterface = udp_multicast\nchannel = {channel}\nport = {port}\n")
-        serve_bus = ["--can-config", str(ini)]
-        play_env["CAN_CONFIG"] = json.dumps({"port": port})  # firmware-sim play has no --port flag
-    else:
-        serve_bus = ["--interface", interface] + (["--channel", channel] if channel else [])
+    bus = _bus(interface, channel, out)
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     mcap, rrd = out / "run.mcap", out / "run.rrd"
     truth = rec / "truth.csv"
     py = sys.executable
-    serve_cmd = [py, "-m", "hil.cli", "serve", *serve_bus, "--scenario", str(rec / "scenario.toml"),
+    serve_cmd = [py, "-m", "hil.cli", "serve", *bus.serve_args, "--scenario", str(rec / "scenario.toml"),
                  "--mcap", str(mcap), "--rrd", str(rrd), "--zenoh-listen", endpoint,
                  "--idle-exit", f"{IDLE_EXIT_S:g}", "--spacecraft", scenario.name]
     if truth.is_file():
         serve_cmd += ["--truth", str(truth)]
-    play_cmd = [py, "-m", "firmware_sim.cli", "play", str(frames), "--interface", str(interface),
-                "--speed", repr(replay_speed), "--quiet"] + (["--channel", channel] if channel else [])
-    bus_txt = f"{interface} {channel or ''}" + (f" port {port}" if port is not None else "")
+    play_cmd = [py, "-m", "firmware_sim.cli", "play", str(frames), "--interface", bus.interface,
+                "--speed", repr(replay_speed), "--quiet"]
+    if bus.channel:
+        play_cmd += ["--channel", bus.channel]
     if not quiet:
         err.write(f"hil demo: {scenario.name}: {n_frames} frames ({(t_last - t_first) / 3600:.1f} h) at "
-                  f"{replay_speed:g}x over {bus_txt}; outputs in {out}\n")
+                  f"{replay_speed:g}x over {bus.describe()}; outputs in {out}\n")
         err.write("hil demo: starting the service (the first run compiles the filter: about a minute)\n")
         err.flush()
     board = _Board()
@@ -389,45 +420,15 @@ def demo(recording: Path = DEFAULT_RECORDING, *, out_dir: Path | None = None, sp
         children.append(service)
         watcher = ZenohWatcher(zenoh_config(listen=[], connect=[endpoint], role="watch"), scenario.name,
                                on_state=board.on_state, on_health=board.on_health, on_alive=board.on_alive)
-        deadline = time.monotonic() + ready_timeout_s
-        while not watcher.wait_alive(0.25):
-            if not service.running():
-                raise TransportError(f"hil serve exited ({service.proc.returncode}) before it was ready; "
-                                     f"{service.log_path}:\n{service.tail()}")
-            if time.monotonic() > deadline:
-                raise TransportError(f"hil serve not ready within {ready_timeout_s:g} s; "
-                                     f"{service.log_path}:\n{service.tail()}")
+        _wait_ready(service, watcher, ready_timeout_s)
         ready_s = time.monotonic() - w0
         bar = _Bar(err, samples_expected, quiet)
         t_play = time.monotonic()
-        player = _Child("firmware-sim play", play_cmd, out / "play.log", env=play_env)
+        player = _Child("firmware-sim play", play_cmd, out / "play.log", env=bus.play_env)
         children.append(player)
-        play_budget = 60.0 + 3.0 * (t_last - t_first) / replay_speed
-        while player.running():
-            bar.draw(board, "replaying")
-            if time.monotonic() - t_play > play_budget:
-                raise TransportError(f"firmware-sim play did not finish within {play_budget:.0f} s")
-            time.sleep(0.2)
+        _replay(player, board, bar, 60.0 + 3.0 * (t_last - t_first) / replay_speed)
         replay_s = time.monotonic() - t_play
-        if player.proc.returncode != 0:
-            raise TransportError(f"firmware-sim play exited {player.proc.returncode}; {player.log_path}:\n"
-                                 f"{player.tail()}")
-        player.stop()
-        # the service may still be working off a backlog (frames wait in its receive queue when the
-        # replay outruns the filter): wait while states keep coming, give up after 60 s without one
-        t_progress, n_seen = time.monotonic(), board.n_states
-        while service.running():
-            bar.draw(board, "finishing")
-            if board.n_states != n_seen:
-                t_progress, n_seen = time.monotonic(), board.n_states
-            if time.monotonic() - t_progress > 60.0 + IDLE_EXIT_S:
-                problems.append("the service did not stop by itself after the replay; stopped with SIGINT")
-                break
-            time.sleep(0.2)
-        rc = service.stop(signal.SIGINT, grace_s=30.0)
-        bar.draw(board, "done", final=True)
-        if rc != 0:
-            raise TransportError(f"hil serve exited {rc}; {service.log_path}:\n{service.tail()}")
+        _finish(service, board, bar, problems)
     finally:
         for ch in reversed(children):  # the player first, then the service (SIGINT: finish the files)
             ch.stop(signal.SIGINT if ch.name == "hil serve" else signal.SIGTERM, grace_s=15.0)
@@ -435,8 +436,9 @@ def demo(recording: Path = DEFAULT_RECORDING, *, out_dir: Path | None = None, sp
             watcher.close()
         if old_term is not None:
             signal.signal(signal.SIGTERM, old_term)
-    return _result(scenario.name, out, mcap, rrd, str(interface), str(channel or ""), port, replay_speed,
-                   n_frames, samples_expected, board, ready_s, replay_s, time.monotonic() - w0, problems)
+    return _result(scenario.name, out, mcap, rrd, bus.interface, str(bus.channel or ""), bus.port,
+                   replay_speed, n_frames, samples_expected, board, ready_s, replay_s, time.monotonic() - w0,
+                   problems)
 
 
 def _result(name: str, out: Path, mcap: Path, rrd: Path, interface: str, channel: str, port: int | None,

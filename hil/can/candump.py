@@ -26,7 +26,7 @@ from hil.can.codec import TimedFrame
 from hil.errors import DataError
 
 __all__ = ["DEFAULT_CHANNEL", "format_line", "parse_line", "write_log", "read_log", "to_message",
-           "read_messages"]
+           "read_messages", "log_times", "truncate_log"]
 
 DEFAULT_CHANNEL = "vcan0"
 
@@ -103,3 +103,41 @@ def read_messages(path: str | Path) -> Iterator[tuple[float, Any]]:
     """``(t_s, can.Message)`` pairs of a log, the input form of :func:`firmware_sim.player.play`."""
     for fr in read_log(path):
         yield fr.t_s, to_message(fr)
+
+
+def log_times(path: Path) -> tuple[float, float, int]:
+    """First and last timestamp [s] and the number of frames of a ``candump -L`` file."""
+    first = last = float("nan")
+    n = 0
+    with open(path, "rb") as fh:
+        for line in fh:
+            if not line.startswith(b"("):
+                continue
+            t = float(line[1:line.index(b")")])
+            if n == 0:
+                first = t
+            last = t
+            n += 1
+    return first, last, n
+
+
+def truncate_log(src: Path, dst: Path, duration_h: float) -> int:
+    """Copy the samples of ``src`` that begin within ``duration_h`` of its first frame to ``dst``.
+
+    A sample begins at a MAG_TIME frame (ID 0x101); the cut is before the first MAG_TIME frame later
+    than the limit, so whole samples are kept.  Lines are copied byte for byte.  Returns the frames kept.
+    """
+    limit = None
+    n = 0
+    with open(src, "rb") as fi, open(dst, "wb") as fo:
+        for line in fi:
+            if not line.startswith(b"("):
+                continue
+            t = float(line[1:line.index(b")")])
+            if limit is None:
+                limit = t + duration_h * 3600.0
+            if t > limit and b" 101#" in line:
+                break
+            fo.write(line)
+            n += 1
+    return n
