@@ -147,12 +147,8 @@ def _nec_to_itrf(r_itrf_m: FloatArray, b_nec_nT: FloatArray) -> FloatArray:
     return np.asarray(b_nec_nT[:, :1] * e_n + b_nec_nT[:, 1:2] * e_e + b_nec_nT[:, 2:3] * e_c)
 
 
-def read_import_csv(path: str | Path) -> ImportedData:
-    """Read and convert an import CSV (module docstring).
-
-    Raises ConfigError for the columns (layout), DataError for the values.
-    """
-    p = Path(path)
+def _read_rows(p: Path) -> tuple[list[str], list[list[str]]]:
+    """The header and the data rows of the CSV (comments and blank lines dropped)."""
     src = str(p)
     try:
         text = p.read_text(encoding="utf-8")
@@ -163,6 +159,13 @@ def read_import_csv(path: str | Path) -> ImportedData:
         raise DataError(f"{src}: need a header and at least two rows")
     reader = csv.reader(lines)
     header = [h.strip() for h in next(reader)]
+    rows = list(reader)
+    return header, rows
+
+
+def _layout(header: list[str], src: str) -> tuple[str, str, bool, bool]:
+    """Check the columns; returns the position group, the field group, and whether velocity and
+    quaternion columns are given."""
     unknown = [h for h in header if h not in _KNOWN]
     if unknown:
         raise ConfigError(f"{src}: unknown column {unknown[0]!r}; allowed: {', '.join(sorted(_KNOWN))}",
@@ -184,8 +187,56 @@ def read_import_csv(path: str | Path) -> ImportedData:
                           key="vx_m_s")
     if field_group == "body" and not has_q:
         raise ConfigError(f"{src}: a body-frame field needs the quaternion columns q0, q1, q2, q3", key="q0")
+    return pos_group, field_group, has_v, has_q
+
+
+def _positions_j2000(pos: FloatArray, pos_group: str, times: Any) -> tuple[FloatArray, Any, Any]:
+    """J2000 positions [m] from the CSV's position group; also the ITRF positions and the
+    ITRF→J2000 matrices when they were computed on the way (else None)."""
+    if pos_group == "j2000":
+        return pos, None, None
+    if pos_group == "itrf":
+        r_itrf = pos
+    else:
+        lat, lon, rad = np.radians(pos[:, 0]), np.radians(pos[:, 1]), pos[:, 2]
+        r_itrf = np.stack([rad * np.cos(lat) * np.cos(lon), rad * np.cos(lat) * np.sin(lon),
+                           rad * np.sin(lat)], axis=1)
+    to_j2000 = itrf_to_j2000_matrix(times)
+    return np.einsum("kij,kj->ki", to_j2000, r_itrf), r_itrf, to_j2000
+
+
+def _field_body(b: FloatArray, field_group: str, q: FloatArray, has_q: bool, times: Any,
+                r_j2000: FloatArray, r_itrf: Any, to_j2000: Any) -> FloatArray:
+    """The measured field in the body frame [nT] (J2000 when no attitude is given)."""
+    if field_group == "body":
+        return b
+    if field_group == "nec":
+        if r_itrf is None:
+            r_itrf = np.einsum("kji,kj->ki", itrf_to_j2000_matrix(times), r_j2000)
+        if to_j2000 is None:
+            to_j2000 = itrf_to_j2000_matrix(times)
+        b = np.einsum("kij,kj->ki", to_j2000, _nec_to_itrf(r_itrf, b))
+    return np.einsum("kij,kj->ki", quat_to_matrix(q), b) if has_q else b
+
+
+def _unit_quaternions(q: FloatArray, src: str) -> FloatArray:
+    qn = np.linalg.norm(q, axis=1)
+    if np.any(np.abs(qn - 1.0) > 1e-3):
+        worst = qn[np.argmax(np.abs(qn - 1.0))]
+        raise DataError(f"{src}: quaternions must have unit norm (found |q| = {worst:.6f})")
+    return q / qn[:, None]
+
+
+def read_import_csv(path: str | Path) -> ImportedData:
+    """Read and convert an import CSV (module docstring).
+
+    Raises ConfigError for the columns (layout), DataError for the values.
+    """
+    p = Path(path)
+    src = str(p)
+    header, rows = _read_rows(p)
+    pos_group, field_group, has_v, has_q = _layout(header, src)
     idx = {h: i for i, h in enumerate(header)}
-    rows = list(reader)
     for k, row in enumerate(rows):
         if len(row) != len(header):
             raise DataError(f"{src}: data row {k + 1} has {len(row)} fields, the header {len(header)}")
@@ -208,45 +259,19 @@ def read_import_csv(path: str | Path) -> ImportedData:
     t_rel = np.asarray(times.seconds_since(times[0]), dtype=np.float64)
     if np.any(np.diff(t_rel) <= 0.0):
         raise DataError(f"{src}: times must be strictly increasing")
-    to_j2000 = None
-    pos = column(POSITION_GROUPS[pos_group])
-    if pos_group == "j2000":
-        r_j2000 = pos
-        r_itrf = None
-    else:
-        if pos_group == "itrf":
-            r_itrf = pos
-        else:
-            lat, lon, rad = np.radians(pos[:, 0]), np.radians(pos[:, 1]), pos[:, 2]
-            r_itrf = np.stack([rad * np.cos(lat) * np.cos(lon), rad * np.cos(lat) * np.sin(lon),
-                               rad * np.sin(lat)], axis=1)
-        to_j2000 = itrf_to_j2000_matrix(times)
-        r_j2000 = np.einsum("kij,kj->ki", to_j2000, r_itrf)
+    r_j2000, r_itrf, to_j2000 = _positions_j2000(column(POSITION_GROUPS[pos_group]), pos_group, times)
     if has_v:
         v_j2000 = column(VELOCITY_COLUMNS)
     else:
         k = min(5, len(rows) - 1)
         v_j2000 = np.asarray(make_interp_spline(t_rel, r_j2000, k=k).derivative()(t_rel))
-    q = column(QUAT_COLUMNS) if has_q else np.tile([1.0, 0.0, 0.0, 0.0], (len(rows), 1))
+    q = np.tile([1.0, 0.0, 0.0, 0.0], (len(rows), 1))
     if has_q:
-        qn = np.linalg.norm(q, axis=1)
-        if np.any(np.abs(qn - 1.0) > 1e-3):
-            worst = qn[np.argmax(np.abs(qn - 1.0))]
-            raise DataError(f"{src}: quaternions must have unit norm (found |q| = {worst:.6f})")
-        q = q / qn[:, None]
-    b = column(FIELD_GROUPS[field_group])
-    if field_group == "body":
-        b_body = b
-    else:
-        if field_group == "nec":
-            if r_itrf is None:
-                r_itrf = np.einsum("kji,kj->ki", itrf_to_j2000_matrix(times), r_j2000)
-            if to_j2000 is None:
-                to_j2000 = itrf_to_j2000_matrix(times)
-            b = np.einsum("kij,kj->ki", to_j2000, _nec_to_itrf(r_itrf, b))
-        b_body = np.einsum("kij,kj->ki", quat_to_matrix(q), b) if has_q else b
+        q = _unit_quaternions(column(QUAT_COLUMNS), src)
+    b_body = _field_body(column(FIELD_GROUPS[field_group]), field_group, q, has_q, times, r_j2000, r_itrf,
+                         to_j2000)
     status = np.zeros(len(rows), dtype=np.int64)
-    if "status" in cols:
+    if "status" in idx:
         try:
             status = np.array([int(row[idx["status"]]) for row in rows], dtype=np.int64)
         except ValueError as exc:
