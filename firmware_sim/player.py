@@ -85,6 +85,64 @@ def _select(frames: Iterable[tuple[float, Any]], start_offset_s: float, decimate
             skipped[0] += 1
 
 
+class _Pacer:
+    """The replay schedule: frame ``t_s`` is due at ``anchor + (t_s − t_first)/speed`` on ``clock``.
+
+    When a frame is later than ``max_lateness_s`` (the process stalled), the schedule slips so that the
+    frame keeps its recorded spacing to the previous one instead of sending the backlog in a burst.
+    """
+
+    def __init__(self, speed: float, max_lateness_s: float, clock: Callable[[], float],
+                 sleep: Callable[[float], Awaitable[Any]]) -> None:
+        self.speed = speed
+        self.unpaced = math.isinf(speed)
+        self.max_lateness_s = max_lateness_s
+        self.clock = clock
+        self.sleep = sleep
+        self.anchor: float | None = None
+        self.t_first = 0.0
+        self.t_prev = self.t_sent_prev = 0.0
+        self.reanchors = 0
+
+    async def wait(self, t_s: float) -> float:
+        """Wait until frame ``t_s`` is due; returns its lateness [s]."""
+        if self.anchor is None:
+            self.anchor, self.t_first = self.clock(), t_s
+        if self.unpaced:
+            await self.sleep(0)
+            return 0.0
+        target = self.anchor + (t_s - self.t_first) / self.speed
+        now = self.clock()
+        if now - target > self.max_lateness_s:
+            new_target = max(now, self.t_sent_prev + (t_s - self.t_prev) / self.speed)
+            self.anchor += new_target - target
+            target = new_target
+            self.reanchors += 1
+        if target > now:
+            await self.sleep(target - now)
+            now = self.clock()
+        return now - target
+
+    def sent(self, t_s: float) -> None:
+        """Record that frame ``t_s`` went out now."""
+        self.t_sent_prev, self.t_prev = self.clock(), t_s
+
+
+async def _send(bus: Any, msg: Any, max_retries: int, sleep: Callable[[float], Awaitable[Any]],
+                retry_on: type[Exception]) -> int:
+    """``bus.send(msg)``, retried every 1 ms on ``retry_on`` (e.g. ENOBUFS: the TX queue is full) up to
+    ``max_retries`` times; returns the retries, TransportError when they run out."""
+    for attempt in range(max_retries + 1):
+        try:
+            bus.send(msg)
+            return attempt
+        except retry_on as exc:
+            if attempt == max_retries:
+                raise TransportError(f"bus.send failed {attempt + 1} times: {exc}") from exc
+            await sleep(0.001)
+    return max_retries
+
+
 async def play(frames: Iterable[tuple[float, Any]], bus: Any, speed: float = 1.0, start_offset_s: float = 0.0,
                decimate: int = 1, progress: Callable[[PlayProgress], None] | None = None, *,
                max_lateness_s: float = 0.25, progress_interval_s: float = 0.25,
@@ -128,43 +186,16 @@ async def play(frames: Iterable[tuple[float, Any]], bus: Any, speed: float = 1.0
     if isinstance(frames, Sequence):
         selected = list(selected)
         total = len(selected)
-    unpaced = math.isinf(speed)
+    pacer = _Pacer(speed, max_lateness_s, clock, sleep)
     t_start = clock()
-    anchor: float | None = None
-    t_first = 0.0
-    sent = reanchors = retries = 0
+    sent = retries = 0
     late_sum = late_max = late = 0.0
     next_report = t_start + progress_interval_s
-    t_s = t_prev = t_sent_prev = 0.0
+    t_s = 0.0
     for t_s, msg in selected:
-        if anchor is None:
-            anchor, t_first = clock(), t_s
-        if unpaced:
-            await sleep(0)
-            late = 0.0
-        else:
-            target = anchor + (t_s - t_first) / speed
-            now = clock()
-            if now - target > max_lateness_s:
-                # stalled: slip the schedule so this frame keeps its spacing to the previous one
-                new_target = max(now, t_sent_prev + (t_s - t_prev) / speed)
-                anchor += new_target - target
-                target = new_target
-                reanchors += 1
-            if target > now:
-                await sleep(target - now)
-                now = clock()
-            late = now - target
-        for attempt in range(max_send_retries + 1):
-            try:
-                bus.send(msg)
-                break
-            except can.CanOperationError as exc:  # e.g. ENOBUFS: the TX queue is full
-                if attempt == max_send_retries:
-                    raise TransportError(f"bus.send failed {attempt + 1} times: {exc}") from exc
-                retries += 1
-                await sleep(0.001)
-        t_sent_prev, t_prev = clock(), t_s
+        late = await pacer.wait(t_s)
+        retries += await _send(bus, msg, max_send_retries, sleep, can.CanOperationError)
+        pacer.sent(t_s)
         sent += 1
         late_sum += late
         late_max = max(late_max, late)
@@ -179,7 +210,7 @@ async def play(frames: Iterable[tuple[float, Any]], bus: Any, speed: float = 1.0
     if progress is not None:
         progress(PlayProgress(sent, total, elapsed, rate, late, t_s, done=True))
     late_mean = late_sum / sent if sent else 0.0
-    return PlayStats(sent, skipped[0], elapsed, late_mean, late_max, reanchors, retries)
+    return PlayStats(sent, skipped[0], elapsed, late_mean, late_max, pacer.reanchors, retries)
 
 
 class TextProgress:
