@@ -40,6 +40,7 @@ from hil.physics.orbits import rsw_matrix
 __all__ = ["ARC_FRACTIONS", "BatchSample", "BatchSolution", "batch_fit"]
 
 FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
 
 #: Arc stages, as fractions of the buffered arc: each stage fits the samples up to that fraction.
 ARC_FRACTIONS: tuple[float, ...] = (0.15, 0.35, 0.65, 1.0)
@@ -153,36 +154,19 @@ def batch_fit(process: Any, layout: Any, samples: Sequence[BatchSample], t0_s: f
     steps = _steps(layout)
     x_prior = np.asarray(x_prior, dtype=np.float64)
     Pp = np.asarray(P_prior, dtype=np.float64)[np.ix_(pidx, pidx)]
-    Pp_inv = np.linalg.inv(Pp)
-    # starting points: the prior, then ± start_sigma along and across the track
-    starts = [x_prior.copy()]
-    if start_sigma_m > 0.0:
-        M = rsw_matrix(x_prior[0:3], x_prior[3:6])
-        for axis in (1, 2):
-            for sign in (1.0, -1.0):
-                x = x_prior.copy()
-                x[0:3] += sign * start_sigma_m * M[axis]
-                starts.append(x)
-    n_start = len(starts)
-    xs = np.array(starts)
+    Pp_inv = np.asarray(np.linalg.inv(Pp), dtype=np.float64)
+    xs = _starting_points(x_prior, start_sigma_m)
+    n_start = len(xs)
     m_total = 0
     iterations = 0
     times = np.array([s.t_s for s in samples])
     span = max(times[-1] - t0_s, 1e-9)
-    sig_p = np.sqrt(np.diag(Pp))
-    best_x = xs.copy()
-    best_cost = np.full(n_start, np.inf)
-    A_best = np.zeros((n_start, p, p))
-    g_best = np.zeros((n_start, p))
-    r_best: list[FloatArray | None] = [None] * n_start   # residuals and ∂r/∂p at each best iterate
-    J_best: list[FloatArray | None] = [None] * n_start
+    lm = _Levenberg(xs, Pp_inv, x_prior[pidx], np.sqrt(np.diag(Pp)), steps)
     for frac in ARC_FRACTIONS:
         arc = [s for s, t in zip(samples, times, strict=True) if t - t0_s <= frac * span + 1e-9]
         if len(arc) < 3:
             continue
-        lam = np.full(n_start, 1e-3)
-        best_cost[:] = np.inf       # a new arc: costs are not comparable with the previous stage's
-        xs = best_x.copy()
+        xs = lm.new_arc()
         for _ in range(max_iter):
             iterations += 1
             # every start and every difference column in one batch: (n_start·(1+p), n)
@@ -193,43 +177,99 @@ def batch_fit(process: Any, layout: Any, samples: Sequence[BatchSample], t0_s: f
             m_total = res.shape[1]
             done = True
             for k in range(n_start):
-                r0 = res[k * (1 + p)]
-                dp = xs[k, pidx] - x_prior[pidx]
-                c = float(r0 @ r0 + dp @ Pp_inv @ dp)
-                if c < best_cost[k]:       # accept: linearise here, relax the damping
-                    rel = (best_cost[k] - c) / max(c, 1.0)
-                    best_cost[k], best_x[k] = c, xs[k]
-                    # ∂r/∂p (p, m) by forward differences
-                    J = (res[k * (1 + p) + 1: (k + 1) * (1 + p)] - r0[None, :]) / steps[:, None]
-                    A_best[k] = J @ J.T + Pp_inv
-                    r_best[k], J_best[k] = r0, J
-                    g_best[k] = -(J @ r0) - Pp_inv @ dp
-                    lam[k] = max(lam[k] / 5.0, 1e-7)
-                    if rel > 1e-4:
-                        done = False
-                else:                      # reject: back to the best iterate, damp harder
-                    lam[k] = min(lam[k] * 10.0, 1e7)
-                    if lam[k] < 1e7:
-                        done = False
-                A = A_best[k] + lam[k] * np.diag(np.diag(A_best[k]))
-                try:
-                    delta = np.linalg.solve(A, g_best[k])
-                except np.linalg.LinAlgError:
-                    delta = np.zeros(p)
-                xs[k] = best_x[k]
-                xs[k, pidx] += delta
-                if np.any(np.abs(delta) > 1e-4 * sig_p + 0.01 * steps):
+                block = res[k * (1 + p): (k + 1) * (1 + p)]
+                if not lm.step(k, block, xs, pidx):
                     done = False
             if done:
                 break
-    cost = best_cost
-    prev_xs = best_x
+    return _solution(process, layout, samples, t0_s, x_prior, P_prior, Pp_inv, pidx, lm, m_total, iterations,
+                     consider_sigma_nT, covariance_scale)
+
+
+def _starting_points(x_prior: FloatArray, start_sigma_m: float) -> FloatArray:
+    """The prior, then ± ``start_sigma_m`` along and across the track (RSW S and W axes): (1 or 5, n)."""
+    starts = [x_prior.copy()]
+    if start_sigma_m > 0.0:
+        M = rsw_matrix(x_prior[0:3], x_prior[3:6])
+        for axis in (1, 2):
+            for sign in (1.0, -1.0):
+                x = x_prior.copy()
+                x[0:3] += sign * start_sigma_m * M[axis]
+                starts.append(x)
+    return np.array(starts)
+
+
+class _Levenberg:
+    """Levenberg–Marquardt iterates of every start: the best iterate, its cost, normal matrix A,
+    gradient g, residuals and ∂r/∂p, and the damping λ (per start)."""
+
+    def __init__(self, xs: FloatArray, Pp_inv: FloatArray, p_prior: FloatArray, sig_p: FloatArray,
+                 steps: FloatArray) -> None:
+        n_start, p = xs.shape[0], steps.size
+        self.Pp_inv, self.p_prior, self.sig_p, self.steps = Pp_inv, p_prior, sig_p, steps
+        self.best_x = xs.copy()
+        self.best_cost = np.full(n_start, np.inf)
+        self.A_best = np.zeros((n_start, p, p))
+        self.g_best = np.zeros((n_start, p))
+        self.r_best: list[FloatArray | None] = [None] * n_start   # residuals and ∂r/∂p at each best iterate
+        self.J_best: list[FloatArray | None] = [None] * n_start
+        self.lam = np.full(n_start, 1e-3)
+
+    def new_arc(self) -> FloatArray:
+        """Restart the damping for a longer arc (costs are not comparable with the previous stage's);
+        returns the iterates to evaluate next (the best ones)."""
+        self.lam = np.full(self.best_cost.size, 1e-3)
+        self.best_cost[:] = np.inf
+        return self.best_x.copy()
+
+    def step(self, k: int, block: FloatArray, xs: FloatArray, pidx: IntArray) -> bool:
+        """Take start ``k``'s residuals at ``xs[k]`` and its difference columns (``block``, (1+p, m)),
+        accept or reject the iterate, and put the next one in ``xs[k]``; True when it has converged."""
+        Pp_inv, steps = self.Pp_inv, self.steps
+        r0 = block[0]
+        dp = xs[k, pidx] - self.p_prior
+        c = float(r0 @ r0 + dp @ Pp_inv @ dp)
+        done = True
+        if c < self.best_cost[k]:       # accept: linearise here, relax the damping
+            rel = (self.best_cost[k] - c) / max(c, 1.0)
+            self.best_cost[k], self.best_x[k] = c, xs[k]
+            # ∂r/∂p (p, m) by forward differences
+            J = (block[1:] - r0[None, :]) / steps[:, None]
+            self.A_best[k] = J @ J.T + Pp_inv
+            self.r_best[k], self.J_best[k] = r0, J
+            self.g_best[k] = -(J @ r0) - Pp_inv @ dp
+            self.lam[k] = max(self.lam[k] / 5.0, 1e-7)
+            if rel > 1e-4:
+                done = False
+        else:                           # reject: back to the best iterate, damp harder
+            self.lam[k] = min(self.lam[k] * 10.0, 1e7)
+            if self.lam[k] < 1e7:
+                done = False
+        A = self.A_best[k] + self.lam[k] * np.diag(np.diag(self.A_best[k]))
+        try:
+            delta = np.linalg.solve(A, self.g_best[k])
+        except np.linalg.LinAlgError:
+            delta = np.zeros(steps.size)
+        xs[k] = self.best_x[k]
+        xs[k, pidx] += delta
+        if np.any(np.abs(delta) > 1e-4 * self.sig_p + 0.01 * steps):
+            done = False
+        return done
+
+
+def _solution(process: Any, layout: Any, samples: Sequence[BatchSample], t0_s: float, x_prior: FloatArray,
+              P_prior: FloatArray, Pp_inv: FloatArray, pidx: IntArray, lm: _Levenberg, m_total: int,
+              iterations: int, consider_sigma_nT: FloatArray | None,
+              covariance_scale: float) -> BatchSolution:
+    """The best start's fit: state, covariance (with the consider parameters' effect), χ²/dof, RMS."""
+    cost = lm.best_cost
+    p = pidx.size
     best = int(np.argmin(cost))
-    if not math.isfinite(float(cost[best])) or not np.any(A_best[best]):
+    if not math.isfinite(float(cost[best])) or not np.any(lm.A_best[best]):
         # no stage had three samples, or no iterate was ever accepted: no fit (rejected by its χ²)
         return BatchSolution(float(t0_s), x_prior.copy(), np.array(P_prior, dtype=np.float64), math.inf,
                              math.inf, len(samples), iterations, best, tuple(float(c) for c in cost))
-    x0 = prev_xs[best].copy()
+    x0 = lm.best_x[best].copy()
     m = max(m_total, 1)
     data_chi2 = cost[best] - float((x0[pidx] - x_prior[pidx]) @ Pp_inv @ (x0[pidx] - x_prior[pidx]))
     chi2_dof = max(data_chi2, 0.0) / max(m - p, 1)
@@ -237,10 +277,10 @@ def batch_fit(process: Any, layout: Any, samples: Sequence[BatchSample], t0_s: f
     P0 = np.array(P_prior, dtype=np.float64)
     P0[pidx, :] = 0.0
     P0[:, pidx] = 0.0
-    A_inv = np.linalg.inv(A_best[best])
+    A_inv = np.linalg.inv(lm.A_best[best])
     P0[np.ix_(pidx, pidx)] = A_inv * covariance_scale
     nc = int(getattr(layout, "n_field", 0))
-    r_at, J_at = r_best[best], J_best[best]
+    r_at, J_at = lm.r_best[best], lm.J_best[best]
     if consider_sigma_nT is not None and nc and r_at is not None and J_at is not None:
         _consider_covariance(process, layout, samples, t0_s, x0, pidx, r_at, J_at, A_inv,
                              np.asarray(consider_sigma_nT, dtype=np.float64), P0, covariance_scale)
