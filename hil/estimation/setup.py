@@ -51,6 +51,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -263,7 +264,7 @@ def build_filter(scenario: Scenario, *, field_nmax: int | None = None,
     step in numba kernels, :mod:`hil.estimation.compiled`) or ``"reference"`` (the numpy filters of
     :mod:`hil.estimation.ukf` and :mod:`hil.estimation.ekf`, which define the result).
     """
-    from hil.estimation.tuning import orbit_period_s, resolve_filter_spec
+    from hil.estimation.tuning import resolve_filter_spec
 
     f = resolve_filter_spec(scenario)
     scenario = replace(scenario, filter=f)
@@ -287,6 +288,23 @@ def build_filter(scenario: Scenario, *, field_nmax: int | None = None,
                                 external_tau_s=f.external_field_tau_h * 3600.0)
     nmax = load_generation(f.field_model).nmax if field_nmax is None else field_nmax
     igrf = IGRFModel(f.field_model, nmax=nmax)
+    measurement, fe = _measurement_model(scenario, igrf, cache, layout, epoch, force.gravity.gm_m3_s2)
+    x0, P0 = _initial_state(scenario, layout, force.gravity.gm_m3_s2, fe)
+    if implementation not in IMPLEMENTATIONS:
+        raise ConfigError(f"filter implementation {implementation!r}: allowed {', '.join(IMPLEMENTATIONS)}")
+    filt = _make_filter(f, process, measurement, layout, x0, P0, implementation == "compiled")
+    return FilterBundle(scenario, ts, epoch, env, cache, force, igrf, layout, process, measurement, x0, P0,
+                        filt, f.acquisition_on, f.acquisition_kappa, f.acquisition_underweight, fe)
+
+def _measurement_model(scenario: Scenario, igrf: IGRFModel, cache: EnvironmentCache, layout: StateLayout,
+                       epoch: Time, gm_m3_s2: float) -> tuple[FieldMeasurementModel, FieldError]:
+    """The scenario's measurement model and the field model's error budget at its orbit.
+
+    The measurement σ adds the sensor noise, the field error's residual (degrees the state leaves out)
+    and, for the vector measurement, the attitude knowledge error, in quadrature."""
+    from hil.estimation.tuning import orbit_period_s
+
+    f: Any = scenario.filter
     kind = f.resolved_measurement
     meas_cls: type[FieldMeasurementModel] = {"scalar": ScalarFieldModel, "scalar_bias": ScalarBiasFieldModel,
                                              "vector": VectorFieldModel}[kind]
@@ -295,7 +313,7 @@ def build_filter(scenario: Scenario, *, field_nmax: int | None = None,
         axis = dipole_axis_itrf(*igrf.coefficients(float(np.asarray(epoch.decimal_year_utc))))
     o = scenario.orbit
     year = float(np.asarray(epoch.decimal_year_utc))
-    period = orbit_period_s(o.semi_major_axis_m, force.gravity.gm_m3_s2)
+    period = orbit_period_s(o.semi_major_axis_m, gm_m3_s2)
     fe = field_error(f, year, o.semi_major_axis_m, float(o.inclination_deg), period,
                      float(scenario.sample_interval_s))
     sigma_meas = math.hypot(f.measurement_noise_nT, fe.residual_nT)
@@ -309,9 +327,18 @@ def build_filter(scenario: Scenario, *, field_nmax: int | None = None,
         rot = (dg * 1e-6, dh * 1e-6)
     measurement = meas_cls(igrf, cache, layout, sigma_meas, epoch=epoch, external_axis_itrf=axis,
                            external_induction=f.external_field_induction, rotation_coefficients=rot)
+    return measurement, fe
+
+
+def _initial_state(scenario: Scenario, layout: StateLayout, gm_m3_s2: float,
+                   fe: FieldError) -> tuple[FloatArray, FloatArray]:
+    """x0 (the orbit's J2000 state plus the initial error, B*₀, zeros) and the diagonal P0, from the
+    scenario's resolved filter spec (every tuning key set)."""
+    f: Any = scenario.filter
+    o = scenario.orbit
     r0, v0 = kepler_to_cartesian(o.semi_major_axis_m, o.eccentricity_value, math.radians(o.inclination_deg),
                                  math.radians(o.raan_deg), math.radians(o.arg_perigee_deg),
-                                 math.radians(o.true_anomaly_deg), force.gravity.gm_m3_s2)
+                                 math.radians(o.true_anomaly_deg), gm_m3_s2)
     x0 = np.zeros(layout.n)
     x0[layout.r] = r0 + np.asarray(f.initial_position_error_km) * 1e3
     x0[layout.v] = v0 + np.asarray(f.initial_velocity_error_m_s)
@@ -322,14 +349,18 @@ def build_filter(scenario: Scenario, *, field_nmax: int | None = None,
                           np.full(layout.n_bias, f.sigma_bias_nT**2),
                           np.full(layout.n_external, f.external_field_sigma_nT**2),
                           consider_initial_sigma_nT(f, fe) ** 2])
-    P0 = np.diag(var)
+    return x0, np.diag(var)
+
+
+def _make_filter(f: Any, process: OrbitProcessModel, measurement: FieldMeasurementModel, layout: StateLayout,
+                 x0: FloatArray, P0: FloatArray,
+                 compiled: bool) -> UnscentedKalmanFilter | ExtendedKalmanFilter:
+    """The UKF or EKF (compiled or reference) with its gate, B* clamp, consider set and step detector;
+    ``f`` the resolved filter spec (every tuning key set)."""
     gate = (GateConfig(enabled=False, warmup_updates=f.gate_warmup_updates) if math.isinf(f.gate_nis)
             else GateConfig(threshold=f.gate_nis, warmup_updates=f.gate_warmup_updates))
     state = FilterState(0.0, x0, P0)
     constraint = bstar_clamp(layout, f.bstar_bounds)
-    if implementation not in IMPLEMENTATIONS:
-        raise ConfigError(f"filter implementation {implementation!r}: allowed {', '.join(IMPLEMENTATIONS)}")
-    compiled = implementation == "compiled"
     filt: UnscentedKalmanFilter | ExtendedKalmanFilter
     if f.type == "ukf":
         ukf_cls = CompiledUKF if compiled else UnscentedKalmanFilter
@@ -344,5 +375,5 @@ def build_filter(scenario: Scenario, *, field_nmax: int | None = None,
         filt.step_detector = StepDetector(StepConfig(
             window=f.step_window, threshold_sigma=f.step_threshold_sigma, release_sigma=f.step_release_sigma,
             max_hold=f.step_max_hold))
-    return FilterBundle(scenario, ts, epoch, env, cache, force, igrf, layout, process, measurement, x0, P0,
-                        filt, f.acquisition_on, f.acquisition_kappa, f.acquisition_underweight, fe)
+    return filt
+
