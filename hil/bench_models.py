@@ -18,6 +18,11 @@ difference):
   term; the magnitude.
 
 Third bodies and SRP (Case A only) are not included: the benchmark case is E.
+
+The recursions repeat those of the filter's models (:mod:`hil.geomag.igrf`,
+:mod:`hil.estimation.orbit_process`) on purpose: the peer is an independent, plain-Python
+implementation, so the FilterPy pass with these models measures a FilterPy user's code and checks
+ours against it, rather than calling our kernels.
 """
 
 from __future__ import annotations

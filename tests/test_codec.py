@@ -241,7 +241,7 @@ def test_cantools_encode_is_decoded_by_fast_path() -> None:
         for fid in FRAME_IDS:
             data = bytearray(db.encode_message(fid, {"COUNTER": c, "CRC": 0, **values[fid]}, scaling=False,
                                                strict=False))
-            data[7] = codec._frame_crc(fid, data)
+            data[7] = codec.frame_crc(fid, data)
             frames.append(bytes(data))
         raw = codec._raw_from_frames(frames)
         assert raw == codec.RawSample(c, t, tuple(b), tuple(q), status)
