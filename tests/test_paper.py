@@ -19,7 +19,7 @@ from hil.scenario import Scenario, load_scenario, parse_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 
-#: docs/paper/README.md, typed in again here (independently of hil/paper.py): id → (avg, max) km.
+#: docs/paper/README.md, typed in again here (independently of hil.paper): id → (avg, max) km.
 SPEC6 = {
     "table2-400km": (0.71, 1.79), "table2-600km": (0.45, 1.12), "table2-800km": (0.48, 1.10),
     "table2-1000km": (0.59, 1.82), "table2-1500km": (0.70, 1.62),
