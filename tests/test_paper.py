@@ -393,12 +393,13 @@ def test_literal_overrides_render_numbers_and_strings() -> None:
 
 
 def test_quick_run_writes_results(tmp_path: Path) -> None:
-    """One row, one seed, both regimes, 2 h arc: results.json/.md with the keys and the ratio."""
+    """One row, one seed, both regimes and the side runs (literal tuning, information bound), 2 h arc:
+    results.json/.md with the keys and the ratio."""
     from hil.cli import main
 
     out, work = tmp_path / "out", tmp_path / "work"
     rc = main(["paper", "table2", "--rows", "table2-600km", "--quick", "--seeds", "1", "--jobs", "1",
-               "--no-figures", "--no-extras", "--out", str(out), "--work", str(work)])
+               "--no-figures", "--out", str(out), "--work", str(work)])
     assert rc == 0
     res = json.loads((out / "results.json").read_text())
     for k in ("format", "git_commit", "machine", "created_utc", "settings", "rows", "timing",
@@ -419,6 +420,9 @@ def test_quick_run_writes_results(tmp_path: Path) -> None:
         track = a["runs"][0]["track_file"]  # relative to the work directory: no machine path in results
         assert not Path(track).is_absolute() and (work / track).is_file()
     assert row["verdict"]["status"] in ("pass", "fail") and "note" in row["verdict"]
+    # the bound run has no gate (gate_nis = inf): strict JSON keeps it as its TOML spelling
+    assert row["bound"]["overrides"]["gate_nis"] == "inf"
+    assert row["literal"]["overrides"]["tuning"] == "paper"
     md = (out / "results.md").read_text()
     assert "table2-600km" in md and "Paper regime" in md and "Realistic regime" in md
     assert not list(work.glob("rec-*")), "recordings must be deleted after use"

@@ -200,7 +200,9 @@ def _row_entry(row: PaperRow, by: dict[tuple[str, str, str], list[dict[str, Any]
         side = by.get((row.id, kind, "paper"), [])
         if side:
             sa = aggregate_runs(row, side)
-            sa["overrides"] = dict(extra)
+            # strict JSON has no inf: a non-finite value is kept as its TOML spelling ("inf")
+            sa["overrides"] = {k: str(v) if isinstance(v, float) and not math.isfinite(v) else v
+                               for k, v in extra}
             sa["runs"] = [{k: r.get(k) for k in ("seed", "stats", "wall_s", "error")} for r in side]
             entry[kind] = sa
     return entry, entry["regimes"].get("realistic" if row.table == "magsat" else "paper")
