@@ -103,33 +103,20 @@ def make_progress_sink(total_samples: int, stream: TextIO, interval_s: float = 0
     return ProgressSink()
 
 
-def _error_collector() -> Any:
-    """A sink keeping running RSS statistics of the error records (for the summary)."""
-    from hil.pipeline import Sink
-
-    class ErrorCollector(Sink):
-        """Running RSS statistics over every error record (for the summary)."""
-
-        def __init__(self) -> None:
-            self.n = 0
-            self.sum = 0.0
-            self.max = 0.0
-            self.last: dict[str, float] = {}
-
-        def on_error(self, rec: Any) -> None:
-            self.n += 1
-            self.sum += rec.rss_km
-            self.max = max(self.max, rec.rss_km)
-            self.last = {"t_h": rec.t_s / 3600.0, "rss_km": rec.rss_km, "radial_km": float(rec.rsw_km[0]),
-                         "along_km": float(rec.rsw_km[1]), "cross_km": float(rec.rsw_km[2]),
-                         "sigma3_radial_km": float(rec.sigma3_rsw_km[0]),
-                         "sigma3_along_km": float(rec.sigma3_rsw_km[1]),
-                         "sigma3_cross_km": float(rec.sigma3_rsw_km[2])}
-
-        def stats(self) -> dict[str, float]:
-            return {"n": self.n, "rss_mean_km_all": self.sum / self.n, "rss_max_km_all": self.max}
-
-    return ErrorCollector()
+def _error_summary(errors: list[Any]) -> tuple[dict[str, float], dict[str, float]]:
+    """The last error record's components and the RSS statistics [km] over all ``errors`` (error
+    records, at least one): ``(final_error, error_stats)`` of :class:`EstimateResult`."""
+    total = largest = 0.0
+    for rec in errors:
+        total += rec.rss_km
+        largest = max(largest, rec.rss_km)
+    rec = errors[-1]
+    last = {"t_h": rec.t_s / 3600.0, "rss_km": rec.rss_km, "radial_km": float(rec.rsw_km[0]),
+            "along_km": float(rec.rsw_km[1]), "cross_km": float(rec.rsw_km[2]),
+            "sigma3_radial_km": float(rec.sigma3_rsw_km[0]),
+            "sigma3_along_km": float(rec.sigma3_rsw_km[1]),
+            "sigma3_cross_km": float(rec.sigma3_rsw_km[2])}
+    return last, {"n": len(errors), "rss_mean_km_all": total / len(errors), "rss_max_km_all": largest}
 
 
 def estimate(rec_dir: str | Path, *, scenario_path: str | Path | None = None,
@@ -139,9 +126,9 @@ def estimate(rec_dir: str | Path, *, scenario_path: str | Path | None = None,
     """Run the pipeline over ``rec_dir/frames.log`` (module docstring); ``None`` paths = no such output."""
     from hil.estimation.setup import build_filter
     from hil.io.frames_source import count_frames, iter_frames
-    from hil.io.truth import TruthSink, TruthTable
-    from hil.pipeline import Pipeline, Sink
+    from hil.pipeline import Pipeline
     from hil.scenario import load_scenario
+    from hil.serve.outputs import build_outputs
 
     d = Path(rec_dir)
     if not d.is_dir():
@@ -155,48 +142,37 @@ def estimate(rec_dir: str | Path, *, scenario_path: str | Path | None = None,
     scenario = load_scenario(sc_path)
     w0 = time.perf_counter()
     bundle = build_filter(scenario)
-    sinks: list[Sink] = []
-    mcap = rrd = None
-    if mcap_path is not None:
-        from hil.io.mcap_sink import McapSink
-
-        mcap = McapSink(mcap_path, metadata={"scenario": scenario.name, "frames": str(frames.resolve()),
-                                             "scenario_path": str(sc_path.resolve()),
-                                             "command": "hil estimate"})
-        sinks.append(mcap)
-    if rrd_path is not None:
-        from hil.io.rerun_sink import RerunSink
-
-        rrd = RerunSink(rrd_path, recording_id=recording_id)
-        sinks.append(rrd)
-    sinks.extend(extra_sinks)
-    truth_sink = None
     truth_file = d / "truth.csv"
-    if truth and truth_file.is_file():
-        truth_sink = TruthSink(TruthTable.from_csv(truth_file), list(sinks))
-        collect = _error_collector()
-        truth_sink.targets.append(collect)
-        sinks.append(truth_sink)
-    else:
-        collect = None
-    if progress is not None:
-        sinks.append(make_progress_sink(count_frames(frames) // 5, progress))
-    pipe = Pipeline(bundle, scenario, sinks, rx_is_mission_time=True)
+    out = build_outputs(
+        mcap_path=mcap_path,
+        mcap_metadata={"scenario": scenario.name, "frames": str(frames.resolve()),
+                       "scenario_path": str(sc_path.resolve()), "command": "hil estimate"},
+        rrd_path=rrd_path, recording_id=recording_id, extra_sinks=extra_sinks,
+        truth=truth_file if truth and truth_file.is_file() else None, collect_errors=True,
+        after=[make_progress_sink(count_frames(frames) // 5, progress)] if progress is not None else [])
+    pipe = Pipeline(bundle, scenario, out.sinks, rx_is_mission_time=True)
     try:
         summary = pipe.run(iter_frames(frames))
     except BaseException:  # Ctrl-C or a bad line in frames.log: still finish the MCAP and the .rrd
         pipe.close()
         raise
-    wall = time.perf_counter() - w0
-    result = EstimateResult(scenario.name, {
+    return _result(scenario.name, summary, out, time.perf_counter() - w0)
+
+
+def _result(name: str, summary: Any, out: Any, wall_s: float, *, extra_stats: dict[str, Any] | None = None,
+            **extra: Any) -> EstimateResult:
+    """The :class:`EstimateResult` of a run: its :class:`~hil.pipeline.RunSummary` (with ``extra``
+    entries), the outputs' paths and, with error records, the final error and the RSS statistics
+    (with ``extra_stats``)."""
+    result = EstimateResult(name, {
         "counters": summary.counters, "rejects": summary.rejects, "gate_rejects": summary.gate_rejects,
         "transitions": [t.to_dict() for t in summary.transitions],
         "pipeline_wall_time_s": summary.wall_time_s, "samples_per_s": summary.samples_per_s,
-        "latency_ms": summary.latency_total_ms,
-    }, None if mcap is None else mcap.path, None if rrd is None else rrd.path, wall)
-    if collect is not None and collect.n:
-        result.final_error = collect.last
-        result.error_stats = collect.stats()
+        "latency_ms": summary.latency_total_ms, **extra,
+    }, None if out.mcap is None else out.mcap.path, None if out.rrd is None else out.rrd.path, wall_s)
+    if out.errors is not None and out.errors.errors:
+        final, stats = _error_summary(out.errors.errors)
+        result.final_error, result.error_stats = final, {**stats, **(extra_stats or {})}
     return result
 
 
@@ -336,9 +312,9 @@ def estimate_mcap(run_mcap: str | Path, *, scenario_path: str | Path | None = No
     """Re-run the filter on a recorded run's ``/can/frames`` (and its ``/truth/state``), as the service
     received them; ``smooth``: add the RTS smoother's track (``/smooth/state``, ``/smooth/error``)."""
     from hil.estimation.setup import build_filter
-    from hil.io.truth import TruthSink
-    from hil.pipeline import Pipeline, Sink
+    from hil.pipeline import Pipeline
     from hil.scenario import load_scenario
+    from hil.serve.outputs import build_outputs
 
     src = Path(run_mcap)
     if not src.is_file():
@@ -353,44 +329,20 @@ def estimate_mcap(run_mcap: str | Path, *, scenario_path: str | Path | None = No
     bundle = build_filter(scenario)
     if smooth:
         bundle.filter.record_history = True
-    sinks: list[Sink] = []
-    mcap = rrd = None
-    if mcap_path is not None:
-        from hil.io.mcap_sink import McapSink
-
-        mcap = McapSink(mcap_path, metadata={"scenario": scenario.name, "scenario_path": str(sc.resolve()),
-                                             "frames": str(src.resolve()), "command": "hil estimate"})
-        sinks.append(mcap)
-    if rrd_path is not None:
-        from hil.io.rerun_sink import RerunSink
-
-        rrd = RerunSink(rrd_path, recording_id=recording_id)
-        sinks.append(rrd)
-    collect = None
-    if truth and table is not None:
-        truth_sink = TruthSink(table, list(sinks))
-        collect = _error_collector()
-        truth_sink.targets.append(collect)
-        sinks.append(truth_sink)
-    if progress is not None:
-        sinks.append(make_progress_sink(len(events) // 5, progress))
-    pipe = Pipeline(bundle, scenario, sinks)  # the service's: receive times are not mission time
+    out = build_outputs(
+        mcap_path=mcap_path,
+        mcap_metadata={"scenario": scenario.name, "scenario_path": str(sc.resolve()),
+                       "frames": str(src.resolve()), "command": "hil estimate"},
+        rrd_path=rrd_path, recording_id=recording_id, truth=table if truth else None, collect_errors=True,
+        after=[make_progress_sink(len(events) // 5, progress)] if progress is not None else [])
+    pipe = Pipeline(bundle, scenario, out.sinks)  # the service's: receive times are not mission time
     try:
         summary = pipe.run(events, close=False)
-        smooth_stats = smooth_outputs(bundle, table if truth else None, mcap, rrd) if smooth else {}
+        smooth_stats = smooth_outputs(bundle, table if truth else None, out.mcap, out.rrd) if smooth else {}
     finally:
         pipe.close()
-    wall = time.perf_counter() - w0
-    result = EstimateResult(scenario.name, {
-        "counters": summary.counters, "rejects": summary.rejects, "gate_rejects": summary.gate_rejects,
-        "transitions": [t.to_dict() for t in summary.transitions],
-        "pipeline_wall_time_s": summary.wall_time_s, "samples_per_s": summary.samples_per_s,
-        "latency_ms": summary.latency_total_ms, "source": str(src),
-    }, None if mcap is None else mcap.path, None if rrd is None else rrd.path, wall)
-    if collect is not None and collect.n:
-        result.final_error = collect.last
-        result.error_stats = {**collect.stats(), **smooth_stats}
-    return result
+    return _result(scenario.name, summary, out, time.perf_counter() - w0, extra_stats=smooth_stats,
+                   source=str(src))
 
 
 def register(subparsers: Any) -> None:

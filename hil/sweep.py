@@ -151,41 +151,27 @@ def draw_scenarios(n: int, seed: int, regime: str, duration_h: float = 48.0,
 # --------------------------------------------------------------------------------------------------
 
 
+def _nis_point(rec: Any) -> tuple[float, float]:
+    """(t [h], NIS per degree of freedom) of a residual record."""
+    return rec.t_s / 3600.0, float(rec.result.nis_nominal) / max(int(rec.result.dof), 1)
+
+
+def _sigma_point(rec: Any) -> tuple[float, float]:
+    """(t [h], √trace P_rr [km]) of a state record."""
+    return rec.t_s / 3600.0, rec.sigma_pos_m / 1000.0
+
+
 def _pipeline(rec_dir: Path, scenario: Any) -> tuple[Any, Any]:
+    """Run the scenario's filter over ``rec_dir``; a :class:`~hil.pipeline.RecordCollector` of the error
+    records, the (t, NIS) of every residual and the (t, σ) of every state, and the pipeline."""
     from hil.estimation.setup import build_filter
     from hil.io.frames_source import iter_frames
     from hil.io.truth import TruthSink, TruthTable
-    from hil.pipeline import Pipeline, Sink
-
-    class Collect(Sink):
-        """The error track, the NIS, the modes and the σ of every state."""
-
-        def __init__(self) -> None:
-            self.t_h: list[float] = []
-            self.rsw: list[Any] = []
-            self.sig3: list[Any] = []
-            self.nees: list[float] = []
-            self.sigma_t_h: list[float] = []
-            self.sigma_km: list[float] = []
-            self.nis_t_h: list[float] = []
-            self.nis: list[float] = []
-
-        def on_residual(self, rec: Any) -> None:
-            self.nis_t_h.append(rec.t_s / 3600.0)
-            self.nis.append(float(rec.result.nis_nominal) / max(int(rec.result.dof), 1))
-
-        def on_state(self, rec: Any) -> None:
-            self.sigma_t_h.append(rec.t_s / 3600.0)
-            self.sigma_km.append(rec.sigma_pos_m / 1000.0)
-
-        def on_error(self, rec: Any) -> None:
-            self.t_h.append(rec.t_s / 3600.0)
-            self.rsw.append(rec.rsw_km)
-            self.sig3.append(rec.sigma3_rsw_km)
-            self.nees.append(rec.nees_pos)
+    from hil.pipeline import Pipeline, RecordCollector
 
     bundle = build_filter(scenario)
-    col = Collect()
+    col = RecordCollector(("residual", "state", "error"),
+                          convert={"residual": _nis_point, "state": _sigma_point})
     truth = TruthSink(TruthTable.from_csv(rec_dir / "truth.csv"), [col])
     pipe = Pipeline(bundle, scenario, [col, truth], rx_is_mission_time=True)
     pipe.run(iter_frames(rec_dir / "frames.log"))
@@ -198,12 +184,18 @@ def window_of(duration_h: float) -> tuple[float, float]:
     return WINDOW_H[0] * f, WINDOW_H[1] * f
 
 
+def _columns(points: list[tuple[float, float]]) -> tuple[list[float], list[float]]:
+    """The two columns of a list of (t, value) points."""
+    return [p[0] for p in points], [p[1] for p in points]
+
+
 def _stats(col: Any, bound: Any, duration_h: float) -> dict[str, Any]:
     import numpy as np
 
-    t = np.asarray(col.t_h)
-    rsw = np.asarray(col.rsw, dtype=float).reshape(-1, 3)
-    s3 = np.asarray(col.sig3, dtype=float).reshape(-1, 3)
+    errors = col.errors
+    t = np.asarray([e.t_s / 3600.0 for e in errors])
+    rsw = np.asarray([e.rsw_km for e in errors], dtype=float).reshape(-1, 3)
+    s3 = np.asarray([e.sigma3_rsw_km for e in errors], dtype=float).reshape(-1, 3)
     rss = np.linalg.norm(rsw, axis=1)
     w0, w1 = window_of(duration_h)
     w = (t >= w0) & (t <= w1)
@@ -214,14 +206,14 @@ def _stats(col: Any, bound: Any, duration_h: float) -> dict[str, Any]:
         good_from = float(t[bad[-1] + 1])
     else:
         good_from = math.inf
-    bt, bs = np.asarray(bound.sigma_t_h), np.asarray(bound.sigma_km)
+    bt, bs = (np.asarray(v) for v in _columns(bound.states))
     bw = (bt >= w0) & (bt <= w1)
     by_h = CONVERGED_BY_H * duration_h / 48.0
     b_at = bs[bt >= by_h]
-    nt, nis = np.asarray(col.nis_t_h), np.asarray(col.nis)
+    nt, nis = (np.asarray(v) for v in _columns(col.residuals))
     nw = (nt >= w0) & (nt <= w1) & np.isfinite(nis)
     cov = (np.abs(rsw[w]) <= s3[w]).mean(axis=0) if w.any() else np.full(3, math.nan)
-    nees = np.asarray(col.nees)[w]
+    nees = np.asarray([e.nees_pos for e in errors])[w]
     return {
         "converged": bool(good_from <= CONVERGED_BY_H * duration_h / 48.0),
         "good_from_h": good_from if math.isfinite(good_from) else None,

@@ -29,7 +29,7 @@ from hil.estimation.ukf import FilterState, UnscentedKalmanFilter
 from hil.io.schemas import iso_utc
 from hil.physics.attitude import quat_to_matrix
 from hil.physics.time import PAPER_EOP_2000, Timescale
-from hil.pipeline import RejectRecord, Sink, StateRecord
+from hil.pipeline import RecordCollector
 from hil.truth_csv import write_truth_csv as write_truth_rows
 
 # ---------------------------------------------------------------- pipeline: fake filter, synthetic samples
@@ -161,38 +161,8 @@ def write_frames(path: Path, samples: list[MagSample], faults: str | None = None
     return None
 
 
-class Collect(Sink):
+class Collect(RecordCollector):
     """Keeps every record (for tests)."""
-
-    def __init__(self) -> None:
-        self.frames: list[Any] = []
-        self.samples: list[Any] = []
-        self.rejects: list[RejectRecord] = []
-        self.residuals: list[Any] = []
-        self.states: list[StateRecord] = []
-        self.health: list[Any] = []
-        self.closed = 0
-
-    def on_frame(self, rec: Any) -> None:
-        self.frames.append(rec)
-
-    def on_sample(self, rec: Any) -> None:
-        self.samples.append(rec)
-
-    def on_reject(self, rec: RejectRecord) -> None:
-        self.rejects.append(rec)
-
-    def on_residual(self, rec: Any) -> None:
-        self.residuals.append(rec)
-
-    def on_state(self, rec: StateRecord) -> None:
-        self.states.append(rec)
-
-    def on_health(self, rec: Any) -> None:
-        self.health.append(rec)
-
-    def close(self) -> None:
-        self.closed += 1
 
 
 # ---------------------------------------------------------------------- truth.csv of the synthetic orbit

@@ -13,12 +13,11 @@ queue, and the consumer yields to the loop every :data:`_YIELD_EVERY` frames eve
 queued.  So the kernel's receive buffer (8 MiB asked, ``net.core.rmem_max`` granted: 4 MiB here,
 about 10,000 datagrams) only has to bridge one pass of the loop, and when frames arrive faster than
 the filter takes them the backlog grows in this process's queue and is worked off afterwards.
-(python-can's ``Notifier(loop=...)`` read one frame per pass and only when the queue was empty: the
-kernel buffer then absorbed the whole deficit, and a ``hil demo`` replay at 2,000 frames/s on a
-2-core AMD EPYC host — the service takes about 1,900 there — lost 11 % of its frames once it
-overflowed.  A receive *thread* does not help on such a buffer: each ``recv`` releases the GIL and
-waits up to the 5 ms switch interval to get it back from the busy filter thread, so it read 256
-frames in 0.4–3.3 s.)  ``virtual`` has no descriptor, so it is read by one daemon thread
+(python-can's ``Notifier(loop=...)`` reads one frame per pass and only when its queue is empty, so
+the kernel buffer would absorb the whole deficit: a ``hil demo`` replay at 2,000 frames/s on a 2-core
+host, where the service takes about 1,900, loses frames.  A receive *thread* does not help: each
+``recv`` releases the GIL and waits up to the 5 ms switch interval to get it back from the busy
+filter thread.)  ``virtual`` has no descriptor, so it is read by one daemon thread
 (``recv`` timeout :data:`NOTIFIER_TIMEOUT_S`, which bounds :meth:`CanSource.close`) that hands its
 frames over with ``call_soon_threadsafe``.  The queue is bounded (``max_backlog``, default
 :data:`RX_BACKLOG_MAX` frames): a full queue drops new frames, counted in :attr:`CanSource.n_dropped`,
@@ -72,7 +71,7 @@ import can
 from hil.errors import ConfigError, TransportError
 
 __all__ = ["RxFrame", "CanBusConfig", "CanSource", "can_bus_config", "default_channel", "parse_can_filters",
-           "add_can_arguments", "bus_config_from_args"]
+           "bus_config_from_args"]
 
 #: Receive-thread poll period (buses without a file descriptor) [s]: bounds how long ``close()`` waits.
 NOTIFIER_TIMEOUT_S = 0.1
@@ -311,23 +310,9 @@ def can_bus_config(interface: str | None = None, channel: str | None = None, bit
                         resolved, source)
 
 
-def add_can_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add ``--interface``, ``--channel``, ``--bitrate``, ``--can-config``, ``--can-filter``."""
-    g = parser.add_argument_group("CAN bus")
-    g.add_argument("--interface", default=None,
-                   help="python-can interface: socketcan | udp_multicast | virtual | ... "
-                        "(default: socketcan if vcan0 is up, else udp_multicast)")
-    g.add_argument("--channel", default=None,
-                   help="bus channel (default: vcan0; udp_multicast: python-can's IPv6 group)")
-    g.add_argument("--bitrate", type=int, default=None, help="bit rate [bit/s] for real controllers")
-    g.add_argument("--can-config", default=None, metavar="FILE",
-                   help="python-can INI config file ([default] section: interface, channel, can_filters...)")
-    g.add_argument("--can-filter", action="append", default=None, metavar="ID:MASK",
-                   help="receive filter in hex, repeatable (e.g. 100:7F8); or a JSON list")
-
-
 def bus_config_from_args(args: argparse.Namespace, **extra: Any) -> CanBusConfig:
-    """:func:`can_bus_config` from the flags of :func:`add_can_arguments`."""
+    """:func:`can_bus_config` from the CAN flags of ``hil serve`` (``interface``, ``channel``,
+    ``bitrate``, ``can_config``, and ``can_filter``: a list of filter specs)."""
     flt: list[dict[str, Any]] | None = None
     for spec in getattr(args, "can_filter", None) or []:
         flt = (flt or []) + (parse_can_filters(spec) or [])

@@ -30,17 +30,7 @@ from typing import IO, Any
 
 from hil.errors import DataError, TransportError
 from hil.io import schemas as S
-from hil.pipeline import (
-    ErrorRecord,
-    FrameRecord,
-    HealthRecord,
-    RejectRecord,
-    ResidualRecord,
-    SampleRecord,
-    Sink,
-    StateRecord,
-    TruthRecord,
-)
+from hil.pipeline import Sink, records
 
 __all__ = ["McapSink", "McapReadResult", "read_mcap", "read_topics"]
 
@@ -155,35 +145,35 @@ class McapSink(Sink):
             self._fh.close()
 
     # ------------------------------------------------------------ sink hooks
-    def on_frame(self, rec: FrameRecord) -> None:
+    def on_frame(self, rec: records.FrameRecord) -> None:
         if self.record_frames:
             self.write("/can/frames", *S.frame_message(rec))
 
-    def on_sample(self, rec: SampleRecord) -> None:
+    def on_sample(self, rec: records.SampleRecord) -> None:
         self.write("/mag/sample", *S.sample_message(rec))
 
-    def on_reject(self, rec: RejectRecord) -> None:
+    def on_reject(self, rec: records.RejectRecord) -> None:
         self.write("/mag/reject", *S.reject_message(rec))
 
-    def on_residual(self, rec: ResidualRecord) -> None:
+    def on_residual(self, rec: records.ResidualRecord) -> None:
         self.write("/estimate/residual", *S.residual_message(rec))
 
-    def on_state(self, rec: StateRecord) -> None:
+    def on_state(self, rec: records.StateRecord) -> None:
         log_time, msg = S.state_message(rec)
         self.write("/estimate/state", log_time, msg)
         if self._fox is not None:
             self._fox.position("estimate", rec.t_unix_utc_s, rec.r_j2000_m, log_time, rec.P_rr_m2)
 
-    def on_truth(self, rec: TruthRecord) -> None:
+    def on_truth(self, rec: records.TruthRecord) -> None:
         log_time, msg = S.truth_message(rec)
         self.write("/truth/state", log_time, msg)
         if self._fox is not None:
             self._fox.position("truth", rec.t_unix_utc_s, rec.r_j2000_m, log_time)
 
-    def on_error(self, rec: ErrorRecord) -> None:
+    def on_error(self, rec: records.ErrorRecord) -> None:
         self.write("/estimate/error", *S.error_message(rec))
 
-    def on_health(self, rec: HealthRecord) -> None:
+    def on_health(self, rec: records.HealthRecord) -> None:
         self.write("/health", *S.health_message(rec))
 
 

@@ -35,16 +35,7 @@ from numpy.typing import ArrayLike
 
 from hil.estimation.lock import MODES
 from hil.io.jsonable import to_jsonable
-from hil.pipeline import (
-    ErrorRecord,
-    FrameRecord,
-    HealthRecord,
-    RejectRecord,
-    ResidualRecord,
-    SampleRecord,
-    StateRecord,
-    TruthRecord,
-)
+from hil.pipeline import records
 
 __all__ = [
     "JSON_SCHEMA_DIALECT",
@@ -248,7 +239,7 @@ def _status_flags(status: int) -> list[str]:
 # Each returns (log_time_ns, message dict).
 
 
-def frame_message(rec: FrameRecord) -> tuple[int, dict[str, Any]]:
+def frame_message(rec: records.FrameRecord) -> tuple[int, dict[str, Any]]:
     """``/can/frames``."""
     t = time_ns(rec.t_mission)
     return t, {"timestamp": {"sec": t // 1_000_000_000, "nsec": t % 1_000_000_000}, "index": rec.index,
@@ -256,7 +247,7 @@ def frame_message(rec: FrameRecord) -> tuple[int, dict[str, Any]]:
                "data": base64.b64encode(rec.data).decode("ascii")}
 
 
-def sample_message(rec: SampleRecord) -> tuple[int, dict[str, Any]]:
+def sample_message(rec: records.SampleRecord) -> tuple[int, dict[str, Any]]:
     """``/mag/sample``."""
     s = rec.sample
     t = s.t_unix_utc_s
@@ -267,7 +258,7 @@ def sample_message(rec: SampleRecord) -> tuple[int, dict[str, Any]]:
                         "status_flags": _status_flags(st) if st else []}
 
 
-def reject_message(rec: RejectRecord) -> tuple[int, dict[str, Any]]:
+def reject_message(rec: records.RejectRecord) -> tuple[int, dict[str, Any]]:
     """``/mag/reject``."""
     t = rec.t_mission
     return time_ns(t), {"timestamp": timestamp(t), "reason": rec.reason, "detail": rec.detail,
@@ -276,7 +267,7 @@ def reject_message(rec: RejectRecord) -> tuple[int, dict[str, Any]]:
                         "time_utc": None if rec.t_unix_utc_s is None else iso_utc(rec.t_unix_utc_s)}
 
 
-def state_message(rec: StateRecord) -> tuple[int, dict[str, Any]]:
+def state_message(rec: records.StateRecord) -> tuple[int, dict[str, Any]]:
     """``/estimate/state``."""
     t = rec.t_unix_utc_s
     return time_ns(t), {
@@ -288,7 +279,7 @@ def state_message(rec: StateRecord) -> tuple[int, dict[str, Any]]:
         "n_updates": rec.n_updates, "n_rejected": rec.n_rejected, "mode": rec.mode}
 
 
-def residual_message(rec: ResidualRecord) -> tuple[int, dict[str, Any]]:
+def residual_message(rec: records.ResidualRecord) -> tuple[int, dict[str, Any]]:
     """``/estimate/residual``."""
     r = rec.result
     t = rec.t_unix_utc_s
@@ -305,7 +296,7 @@ def residual_message(rec: ResidualRecord) -> tuple[int, dict[str, Any]]:
         "innovation_scale": rec.innovation_scale, "mode": rec.mode}
 
 
-def truth_message(rec: TruthRecord) -> tuple[int, dict[str, Any]]:
+def truth_message(rec: records.TruthRecord) -> tuple[int, dict[str, Any]]:
     """``/truth/state``."""
     t = rec.t_unix_utc_s
     return time_ns(t), {"timestamp": timestamp(t), "time_utc": iso_utc(t), "t_s": rec.t_s,
@@ -313,7 +304,7 @@ def truth_message(rec: TruthRecord) -> tuple[int, dict[str, Any]]:
                         "interpolated": rec.interpolated}
 
 
-def error_message(rec: ErrorRecord) -> tuple[int, dict[str, Any]]:
+def error_message(rec: records.ErrorRecord) -> tuple[int, dict[str, Any]]:
     """``/estimate/error``."""
     t = rec.t_unix_utc_s
     e = rec.rsw_km
@@ -326,7 +317,7 @@ def error_message(rec: ErrorRecord) -> tuple[int, dict[str, Any]]:
         "acquisition": rec.acquisition, "mode": rec.mode}
 
 
-def health_message(rec: HealthRecord) -> tuple[int, dict[str, Any]]:
+def health_message(rec: records.HealthRecord) -> tuple[int, dict[str, Any]]:
     """``/health``."""
     t = rec.t_unix_utc_s
     return time_ns(t), {

@@ -74,13 +74,13 @@ from hil.io.zenoh_keys import (
     record_to_dict,
     spacecraft_of_key,
 )
+from hil.pipeline import Sink
 
 __all__ = [
     "DEFAULT_ENDPOINT", "DEFAULT_LISTEN", "DEFAULT_CONNECT_WATCH", "KINDS", "PAYLOAD_SCHEMA", "ENCODING",
     "ZenohSink", "ZenohWatcher", "zenoh_config", "open_session", "key_for", "latest_key", "alive_key",
     "check_spacecraft", "spacecraft_of_key", "encode_record", "decode_payload",
-    "record_to_dict", "payload_schema", "asks_for_tls",
-    "add_zenoh_arguments", "config_from_args",
+    "record_to_dict", "payload_schema", "asks_for_tls", "config_from_args",
 ]
 
 log = logging.getLogger(__name__)
@@ -248,23 +248,9 @@ def open_session(config: zenoh.Config) -> zenoh.Session:
         raise TransportError(f"cannot open a zenoh session: {text}") from exc
 
 
-def add_zenoh_arguments(parser: argparse.ArgumentParser, *, role: str = "serve") -> None:
-    """Add ``--zenoh-listen``, ``--zenoh-connect`` (alias ``--connect`` for watch) and ``--zenoh-config``."""
-    g = parser.add_argument_group("zenoh")
-    listen_default = "none" if role == "watch" else DEFAULT_ENDPOINT
-    g.add_argument("--zenoh-listen", action="append", metavar="ENDPOINT", default=None,
-                   help=f"endpoint to listen on, repeatable (default: {listen_default}); "
-                        "'none' listens nowhere")
-    names = ["--connect", "--zenoh-connect"] if role == "watch" else ["--zenoh-connect"]
-    connect_default = DEFAULT_ENDPOINT if role == "watch" else "none"
-    g.add_argument(*names, dest="zenoh_connect", action="append", metavar="ENDPOINT", default=None,
-                   help=f"endpoint to connect to, repeatable (default: {connect_default})")
-    g.add_argument("--zenoh-config", metavar="FILE", default=None,
-                   help="zenoh config file (JSON5: endpoints, TLS, access control); flags override it")
-
-
 def config_from_args(args: argparse.Namespace, *, role: str = "serve") -> zenoh.Config:
-    """:func:`zenoh_config` from the flags added by :func:`add_zenoh_arguments`."""
+    """:func:`zenoh_config` from the zenoh flags of ``hil serve`` (``zenoh_listen``, ``zenoh_connect``,
+    ``zenoh_config``: lists of endpoints, ``none`` for none, and a config file)."""
     def eps(v: list[str] | None) -> list[str] | None:
         if v is None:
             return None
@@ -277,7 +263,7 @@ def config_from_args(args: argparse.Namespace, *, role: str = "serve") -> zenoh.
 # ------------------------------------------------------------------ publisher side
 
 
-class ZenohSink:
+class ZenohSink(Sink):
     """A pipeline sink publishing state, residual and health records over zenoh.
 
     Parameters
@@ -294,10 +280,11 @@ class ZenohSink:
     Notes
     -----
     Sink methods (called by the pipeline, on its thread): :meth:`on_state`, :meth:`on_residual`,
-    :meth:`on_health` publish; :meth:`on_frame`, :meth:`on_sample`, :meth:`on_reject` do nothing
-    (frames and samples go to MCAP only; rejects reach zenoh through residual and health
-    records).  None of them raises.  The queryable answers from zenoh's threads; it reads the
-    latest payload bytes, replaced atomically on each put.
+    :meth:`on_health` publish; the other hooks are :class:`~hil.pipeline.Sink`'s no-ops (frames and
+    samples go to MCAP only; rejects reach zenoh through residual and health records; the truth and
+    estimate − truth are never published, they stay in MCAP/Rerun).  None of them raises.  The
+    queryable answers from zenoh's threads; it reads the latest payload bytes, replaced atomically
+    on each put.
     """
 
     def __init__(self, session_or_config: zenoh.Session | zenoh.Config | None, spacecraft: str, *,
@@ -347,21 +334,6 @@ class ZenohSink:
     def on_health(self, record: Any) -> None:
         """Publish on ``hil/<sc>/health``."""
         self._publish("health", record)
-
-    def on_frame(self, *_args: Any, **_kwargs: Any) -> None:
-        """Raw frames are not published over zenoh (MCAP ``/can/frames`` has them)."""
-
-    def on_sample(self, *_args: Any, **_kwargs: Any) -> None:
-        """Decoded samples are not published over zenoh (MCAP ``/mag/sample`` has them)."""
-
-    def on_reject(self, *_args: Any, **_kwargs: Any) -> None:
-        """Rejects reach zenoh through the residual and health records."""
-
-    def on_truth(self, *_args: Any, **_kwargs: Any) -> None:
-        """The truth is never published (the bench's users compare offline, in MCAP/Rerun)."""
-
-    def on_error(self, *_args: Any, **_kwargs: Any) -> None:
-        """Estimate − truth stays in MCAP/Rerun."""
 
     def _publish(self, kind: str, record: Any) -> None:
         if self._closed:
