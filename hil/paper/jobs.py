@@ -21,11 +21,12 @@ from typing import Any
 
 from hil.errors import DataError
 from hil.paper.plan import Job, RunSpec
+from hil.pipeline.sink import Sink
 
 __all__ = ["TrackSink", "Windows", "note", "run_job", "decimate_recording"]
 
 
-class TrackSink:
+class TrackSink(Sink):
     """Pipeline sink keeping the error track in memory: per error record ``t_h``, ``rss_km``,
     ``rsw_km`` (3,), ``sig3_km`` (3,) and the filter's ``sigma_pos_km`` = √trace P_rr of the same state,
     plus B* and the bias estimates (for Fig. 3).  Put it among the sinks the truth sink feeds
@@ -42,15 +43,6 @@ class TrackSink:
         self._sigma = math.nan
         self._bias: Any = ()
         self._bstar = math.nan
-
-    # the Sink interface, duck-typed (hil.pipeline.Sink: every hook optional)
-    def on_frame(self, rec: Any) -> None: ...
-    def on_sample(self, rec: Any) -> None: ...
-    def on_reject(self, rec: Any) -> None: ...
-    def on_residual(self, rec: Any) -> None: ...
-    def on_truth(self, rec: Any) -> None: ...
-    def on_health(self, rec: Any) -> None: ...
-    def close(self) -> None: ...
 
     def on_state(self, rec: Any) -> None:
         self._sigma = rec.sigma_pos_m / 1000.0
@@ -139,8 +131,8 @@ def _smooth(rec_dir: Path, scenario: Any, windows: Windows) -> dict[str, Any]:
     bundle.filter.record_history = True
     table = TruthTable.from_csv(rec_dir / "truth.csv")
     track = TrackSink()
-    truth_sink = TruthSink(table, [track])  # type: ignore[list-item]
-    pipe = Pipeline(bundle, scenario, [track, truth_sink], rx_is_mission_time=True)  # type: ignore[list-item]
+    truth_sink = TruthSink(table, [track])
+    pipe = Pipeline(bundle, scenario, [track, truth_sink], rx_is_mission_time=True)
     pipe.run(iter_frames(rec_dir / "frames.log"))
     t_filter = time.perf_counter() - t0
     hist = bundle.filter.history()
