@@ -2,9 +2,9 @@
 
 * ``docs/reference/cli.md`` from the argparse parsers: :func:`hil.cli.build_parser` (every ``hil``
   subcommand registers itself there) and :func:`firmware_sim.cli.build_parser`.
-* ``docs/reference/scenario.md`` from the scenario schema, the frozen dataclasses of
-  :mod:`hil.scenario`: TOML key, Python type and default from the dataclass fields, the meaning from
-  the reStructuredText table in each class docstring (the third column, continuation lines joined).
+* ``docs/reference/scenario.md`` from the scenario schema, the declared fields of the spec dataclasses
+  of :mod:`hil.scenario` (:mod:`hil.scenario.schema`): per key its dotted TOML name (table and
+  sub-table), Python type, default, allowed values, unit and one-line doc.
 
 Usage::
 
@@ -81,49 +81,17 @@ def cli_markdown() -> str:
 
 # ---------------------------------------------------------------------------------- the scenario
 
-_KEY_ROW = re.compile(r"^``(?P<key>[A-Za-z0-9_]+)``")
-
-
-def _docstring_meanings(cls: type) -> dict[str, str]:
-    """key → meaning from the reST simple tables of ``cls.__doc__`` (the column after the default)."""
-    doc = inspect.cleandoc(cls.__doc__ or "")
-    meanings: dict[str, str] = {}
-    cols: list[int] | None = None
-    key: str | None = None
-    for line in doc.splitlines():
-        if re.fullmatch(r"=+( +=+)+", line.strip()):
-            cols = [m.start() for m in re.finditer(r"=+", line)]
-            key = None
-            continue
-        if cols is None or len(cols) < 3 or not line.strip():
-            continue
-        first = line[cols[0]:cols[1]].strip()
-        rest = line[cols[2]:].strip() if len(line) > cols[2] else ""
-        m = _KEY_ROW.match(first)
-        if m:
-            key = m.group("key")
-            meanings[key] = rest
-        elif not first and key is not None and rest:
-            meanings[key] = f"{meanings[key]} {rest}".strip()
-    return meanings
-
 
 def _docstring_summary(cls: type) -> str:
-    """The class docstring up to its first table, as one paragraph per blank-line block."""
-    doc = inspect.cleandoc(cls.__doc__ or "")
-    keep: list[str] = []
-    for line in doc.splitlines():
-        if line.strip().startswith("==="):
-            break
-        keep.append(line)
-    text = "\n".join(keep).strip()
-    paragraphs = [" ".join(p.split()) for p in re.split(r"\n\s*\n", text) if p.strip()]
+    """The class docstring, one paragraph per blank-line block, inline literals as Markdown code (a
+    paragraph that points at this page is left out)."""
+    text = inspect.cleandoc(cls.__doc__ or "")
+    paragraphs = [" ".join(p.split()) for p in re.split(r"\n\s*\n", text)
+                  if p.strip() and "docs/reference/scenario.md" not in p]
     return "\n\n".join(paragraphs).replace("``", "`")
 
 
 def _toml(value: Any) -> str:
-    if value is None:
-        return "unset"
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, str):
@@ -137,33 +105,72 @@ def _cell(text: str) -> str:
     return text.replace("``", "`").replace("|", "\\|")
 
 
-def _table_rows(cls: type, prefix: str) -> tuple[list[str], list[type]]:
-    meanings = _docstring_meanings(cls)
-    rows: list[str] = []
-    nested: list[type] = []
-    for f in dataclasses.fields(cls):
-        if f.name.startswith("_"):
-            continue
-        key = f.metadata.get("toml", f.name)
-        if f.default_factory is not dataclasses.MISSING:  # a nested table
-            table = f.default_factory
-            if dataclasses.is_dataclass(table):
-                nested.append(table)  # type: ignore[arg-type]
-                rows.append(f"| `[{key}]` | table | defaults | see [`[{key}]`](#{key}) |")
-                continue
-            default = _toml(table())
-        elif f.default is dataclasses.MISSING:
-            table = getattr(sys.modules[cls.__module__], str(f.type), None)
-            if isinstance(table, type) and dataclasses.is_dataclass(table):
-                nested.append(table)
-                rows.append(f"| `[{key}]` | table | **required** | see [`[{key}]`](#{key}) |")
-                continue
-            default = "**required**"
-        else:
-            default = f"`{_toml(f.default)}`"
-        rows.append(f"| `{prefix}{key}` | `{_cell(str(f.type))}` | {default} | "
-                    f"{_cell(meanings.get(key, meanings.get(f.name, '')))} |")
-    return rows, nested
+def _anchor(dotted: str) -> str:
+    """The heading anchor of ``## `[dotted]` `` (GitHub's rule, as myst_heading_anchors)."""
+    return re.sub(r"[^\w\- ]", "", dotted.lower())
+
+
+def _default(f: dataclasses.Field[Any], key: Any) -> str:
+    from hil.scenario.schema import Table
+
+    if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+        return "**required**"
+    if isinstance(key, Table):
+        return "defaults"
+    if f.default is None:
+        return "derived" if key.derived else "unset"
+    return f"`{_toml(f.default)}`"
+
+
+def _row(dotted: str, f: dataclasses.Field[Any], key: Any) -> str:
+    from hil.scenario.schema import Table
+
+    if isinstance(key, Table):
+        name = f"[{dotted}]"
+        return (f"| `{name}` | table | {_default(f, key)} | | | {_cell(key.doc)}: see "
+                f"[`{name}`](#{_anchor(dotted)}) |")
+    return (f"| `{dotted}` | `{_cell(str(f.type))}` | {_default(f, key)} | {_cell(key.allowed())} | "
+            f"{_cell(key.unit)} | {_cell(key.doc)} |")
+
+
+_HEAD = ["| key | type | default | allowed | unit | meaning |", "|---|---|---|---|---|---|"]
+
+
+def _table_section(cls: type, level: str) -> tuple[list[str], list[type]]:
+    """The section of one spec class (its sub-tables as subsections) and the nested spec classes."""
+    from hil.scenario.schema import Table, dotted_key, layout
+
+    name = cls.TABLE  # type: ignore[attr-defined]
+    lay = layout(cls)
+    title = "Top level" if not name else f"`[{name}]`"
+    rows, nested = [], []
+    for f in lay.keys.values():
+        key = f.metadata["key"]
+        rows.append(_row(dotted_key(name, f), f, key))
+        if isinstance(key, Table):
+            nested.append(key.cls)
+    rows += [f"| `[{name}.{sub}]` | table | defaults | | | see [`[{name}.{sub}]`]"
+             f"(#{_anchor(f'{name}.{sub}')}) |" for sub in lay.subtables]
+    lines = [f"{level} {title}", "", _docstring_summary(cls), "", *_HEAD, *rows, ""]
+    for sub, fields in lay.subtables.items():
+        lines += [f"{level}# `[{name}.{sub}]`", "", _cell(cls.SUBTABLES[sub]), "", *_HEAD,  # type: ignore[attr-defined]
+                  *(_row(dotted_key(name, f), f, f.metadata["key"]) for f in fields.values()), ""]
+    return lines, nested
+
+
+def _flat_spellings(classes: list[type]) -> list[str]:
+    from hil.scenario.schema import dotted_key, layout
+
+    rows = [f"| `{cls.TABLE}.{f.name}` | `{dotted_key(cls.TABLE, f)}` |"  # type: ignore[attr-defined]
+            for cls in classes for fields in layout(cls).subtables.values() for f in fields.values()]
+    if not rows:
+        return []
+    return ["## Flat spellings (deprecated)", "",
+            "The keys of a sub-table may still be written directly in their table under these names",
+            "(`acquisition = true` for `enabled`). A scenario file that does gets a `DeprecationWarning`",
+            "naming the sub-table spelling; a key given both ways is an error. `Scenario.to_dict()` and",
+            "the mappings `parse_scenario` reads use these names without a warning.", "",
+            "| flat spelling | write instead |", "|---|---|", *rows, ""]
 
 
 def scenario_markdown() -> str:
@@ -171,22 +178,22 @@ def scenario_markdown() -> str:
     from hil import scenario as sc
 
     lines = [GENERATED_NOTE, "", "# Scenario file reference", "",
-             "Every key of a scenario file (TOML), as `hil/scenario.py` defines it: the Python type",
-             "and default of each dataclass field, and the meaning from the class docstrings. Unknown",
-             "keys, wrong types, values out of range and missing required keys are errors that name the",
-             "dotted key (exit code 2). Integers are accepted where a float is expected; booleans never",
-             "count as numbers. `unset` means the key has no fixed default: the meaning says what fills",
-             "it (for `[filter]` mostly the preset `filter.tuning`, see",
-             "[robust defaults](../robust-defaults.md)). How to write a scenario:",
-             "[the scenario guide](../guide/scenarios.md).", ""]
-    top_rows, tables = _table_rows(sc.Scenario, "")
-    lines += ["## Top level", "", _docstring_summary(sc.Scenario), "",
-              "| key | type | default | meaning |", "|---|---|---|---|", *top_rows, ""]
-    for table in tables:
-        name = table._TABLE  # type: ignore[attr-defined]
-        rows, _ = _table_rows(table, f"{name}.")
-        lines += [f"## `[{name}]`", "", _docstring_summary(table), "",
-                  "| key | type | default | meaning |", "|---|---|---|---|", *rows, ""]
+             "Every key of a scenario file (TOML), as the declarations in `hil/scenario/` define it: the",
+             "Python type, the default, the allowed values, the unit and the meaning. Unknown keys, wrong",
+             "types, values out of range and missing required keys are errors that name the dotted key",
+             "(exit code 2). Integers are accepted where a float is expected; booleans never count as",
+             "numbers. `derived` means the key is unset by default and the meaning says what fills it",
+             "(for `[filter]` mostly the preset `filter.tuning`, see",
+             "[robust defaults](../robust-defaults.md)); `unset` means it is simply not given. How to",
+             "write a scenario: [the scenario guide](../guide/scenarios.md).", ""]
+    classes, todo = [], [sc.Scenario]
+    while todo:
+        cls = todo.pop(0)
+        section, nested = _table_section(cls, "##")
+        lines += section
+        classes.append(cls)
+        todo += nested
+    lines += _flat_spellings(classes)
     text = "\n".join(lines)
     text = re.sub(r"\n{3,}", "\n\n", text)
     return text.rstrip() + "\n"

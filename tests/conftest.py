@@ -57,7 +57,7 @@ inclination_deg = 98.3
 tuning = "paper"
 measurement = "{measurement}"
 measurement_noise_nT = {NOISE_NT}
-acquisition = {"true" if acquisition else "false"}
+acquisition.enabled = {"true" if acquisition else "false"}
 {extra}
 """
 
@@ -220,7 +220,7 @@ perigee_altitude_km = 600.0
 inclination_deg = 98.3
 [filter]
 initial_position_error_km = [30.0, 30.0, 30.0]
-acquisition = false                      # start tracking: the gate then acts on the injected faults
+acquisition.enabled = false              # start tracking: the gate then acts on the injected faults
 """
 
 N_SAMPLES = 451

@@ -169,11 +169,11 @@ inclination_deg = 98.3
 field_model = "IGRF8"
 initial_position_error_km = [30.0, 30.0, 30.0]
 kappa = 0.0
-acquisition = false
-consider_field_degree = 2
-consider_field_sigma_nT = 3.0
-field_correction = "consider"
-field_rotation = false
+acquisition.enabled = false
+field_error.degree = 2
+field_error.sigma_nT = 3.0
+field_error.correction = "consider"
+field_error.rotation = false
 """
 
 
@@ -204,8 +204,8 @@ def test_scalar_model_adds_the_corrections_of_the_gauss_coefficients() -> None:
         bh = bh / np.linalg.norm(bh)
         assert H[0, 7 + k] == pytest.approx(float(bh @ unit_coefficient_fields_itrf_nT(r_itrf, 2)[k]),
                                             rel=1e-12)
-    plain = build_filter(parse_scenario(SCEN.replace("consider_field_degree = 2",
-                                                     "consider_field_degree = 0")))
+    plain = build_filter(parse_scenario(SCEN.replace("field_error.degree = 2",
+                                                     "field_error.degree = 0")))
     yp, Hp = plain.measurement.predict_with_jacobian(x[:7], t_s)
     assert y[0] == pytest.approx(yp[0], rel=1e-13)
     np.testing.assert_allclose(H[0, :7], Hp[0], rtol=1e-12, atol=1e-18)
@@ -218,7 +218,7 @@ def test_scalar_model_adds_the_corrections_of_the_gauss_coefficients() -> None:
 
 
 def test_bad_consider_settings() -> None:
-    with pytest.raises(ConfigError, match="consider_field_degree"):
+    with pytest.raises(ConfigError, match=r"filter\.field_error\.degree = 7"):
         parse_scenario(SCEN.replace("= 2", "= 7", 1))
     with pytest.raises(ConfigError):
         StateLayout(True, 0, 5)
@@ -281,8 +281,8 @@ def test_the_field_rotation_state_rotates_the_degrees_above_the_corrections() ->
     """Derived default: corrections of degrees 1–4 and ψ (µrad); h(x with ψ) = |B| of the filter's
     coefficients with degrees 5–13 rotated east by ψ (to first order in ψ), ∂h/∂ψ its derivative, and the
     filter updates them (no consider slice)."""
-    text = SCEN.replace('field_correction = "consider"\nfield_rotation = false\n', "")
-    text = text.replace("consider_field_degree = 2\nconsider_field_sigma_nT = 3.0\n", "")
+    text = SCEN.replace('field_error.correction = "consider"\nfield_error.rotation = false\n', "")
+    text = text.replace("field_error.degree = 2\nfield_error.sigma_nT = 3.0\n", "")
     b = build_filter(parse_scenario(text))
     lay = b.layout
     assert (lay.n_consider, lay.n_rotation) == (24, 1) and b.filter.consider is None
@@ -320,8 +320,8 @@ def test_the_field_rotation_state_rotates_the_degrees_above_the_corrections() ->
 def test_compiled_correction_terms_are_the_basis_fields(measurement: str) -> None:
     """The models' compiled correction terms (sparse unit-coefficient entries and the rotation's synthesis,
     ``CorrectionTables``) give the u of the explicit basis ``correction_basis_itrf_nT``, for many states."""
-    text = SCEN.replace('field_correction = "consider"\nfield_rotation = false\n', "")
-    text = text.replace("consider_field_degree = 2\nconsider_field_sigma_nT = 3.0\n", "")
+    text = SCEN.replace('field_error.correction = "consider"\nfield_error.rotation = false\n', "")
+    text = text.replace("field_error.degree = 2\nfield_error.sigma_nT = 3.0\n", "")
     text += 'estimate_bias = "xyz"\n'
     if measurement == "vector":
         text += 'measurement = "vector"\n'
@@ -353,7 +353,7 @@ def test_pipeline_switches_the_consider_block_on_after_start_h(tmp_path: Path) -
     from hil.io.frames_source import iter_frames
     from hil.pipeline import Pipeline, Sink
 
-    text = SCEN + "consider_field_start_h = 0.5\n"
+    text = SCEN + "field_error.start_h = 0.5\n"
     (tmp_path / "sc.toml").write_text(text)
     gen.generate(tmp_path / "sc.toml", tmp_path / "rec", quiet=True)
     frames = list(iter_frames(tmp_path / "rec" / "frames.log"))

@@ -37,17 +37,21 @@ def test_generated_reference_is_up_to_date(tmp_path: Path) -> None:
 
 
 def test_scenario_reference_has_every_key() -> None:
-    import dataclasses
-
     from hil import scenario as sc
+    from hil.scenario.schema import Table, declared, dotted_key
 
     text = (DOCS / "reference" / "scenario.md").read_text(encoding="utf-8")
-    for cls in (sc.OrbitSpec, sc.SpacecraftSpec, sc.TruthSpec, sc.SensorSpec, sc.FilterSpec):
-        for f in dataclasses.fields(cls):
-            assert f"`{cls._TABLE}.{f.name}`" in text, f"{cls._TABLE}.{f.name}"
-    for f in dataclasses.fields(sc.FilterSpec):
-        row = next(line for line in text.splitlines() if line.startswith(f"| `filter.{f.name}`"))
-        assert row.rstrip("| ").split("|")[-1].strip(), f"filter.{f.name} has no meaning in the docstring"
+    lines = text.splitlines()
+    for cls in (sc.Scenario, sc.OrbitSpec, sc.SpacecraftSpec, sc.TruthSpec, sc.SensorSpec, sc.FilterSpec):
+        for f, key in declared(cls):
+            if isinstance(key, Table):
+                continue
+            dotted = dotted_key(cls.TABLE, f)
+            row = next((line for line in lines if line.startswith(f"| `{dotted}` |")), None)
+            assert row is not None, dotted
+            assert row.rstrip("| ").split("|")[-1].strip(), f"{dotted} has no meaning"
+            if key.sub:  # the flat spelling and the one to write instead
+                assert f"| `{cls.TABLE}.{f.name}` | `{dotted}` |" in text, f"{cls.TABLE}.{f.name}"
 
 
 def _markdown_files() -> list[Path]:

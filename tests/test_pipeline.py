@@ -169,8 +169,8 @@ def test_snapshot_restore_continues_identically(tmp_path: Path) -> None:
 
 
 def test_snapshot_restore_with_acquisition_and_guards(tmp_path: Path) -> None:
-    src = scenario_text(acquisition=True, extra="acquisition_exit_sigma_km = 3.0\n"
-                        "acquisition_exit_updates = 5\nacquisition_underweight = 2.0")
+    src = scenario_text(acquisition=True, extra="acquisition.exit_sigma_km = 3.0\n"
+                        "acquisition.exit_updates = 5\nacquisition.underweight = 2.0")
     full, part_b, p_full, p_b = _split_run(tmp_path, src, 80, 10)  # the split falls inside acquisition
     assert full.states[9].acquisition, "precondition: still acquiring at the split"
     assert [s.acquisition for s in full.states[10:]] == [s.acquisition for s in part_b.states]
@@ -189,9 +189,9 @@ def test_snapshot_restore_with_acquisition_and_guards(tmp_path: Path) -> None:
 
 def test_acquisition_transition_follows_the_rule(tmp_path: Path) -> None:
     exit_km, k_upd = 3.0, 5
-    src = scenario_text(acquisition=True, extra=f"acquisition_exit_sigma_km = {exit_km}\n"
-                        f"acquisition_exit_updates = {k_upd}\nacquisition_underweight = 2.0\n"
-                        "acquisition_kappa = 0.0")
+    src = scenario_text(acquisition=True, extra=f"acquisition.exit_sigma_km = {exit_km}\n"
+                        f"acquisition.exit_updates = {k_upd}\nacquisition.underweight = 2.0\n"
+                        "acquisition.kappa = 0.0")
     samples = make_samples(120)
     write_frames(tmp_path / "frames.log", samples)
     bundle = fake_bundle()
@@ -212,7 +212,7 @@ def test_acquisition_transition_follows_the_rule(tmp_path: Path) -> None:
     ev = [h for h in col.health if h.event == "acquisition_exit"]
     assert len(ev) == 1 and ev[0].transitions == (tr,) and not ev[0].acquisition
     # acquisition_min_h delays the exit
-    src_late = src + "acquisition_min_h = 0.25\n"
+    src_late = src + "acquisition.min_h = 0.25\n"
     p2, col2 = run_log(tmp_path / "frames.log", src_late)
     assert p2.transitions[0].t_s >= 900.0 > tr.t_s
 

@@ -91,15 +91,15 @@ field_model = "IGRF3"
 def test_scenario_builds_the_state_and_rejects_bad_values() -> None:
     b0 = build_filter(parse_scenario(_SCEN.format(extra="")))
     b = build_filter(parse_scenario(_SCEN.format(
-        extra="estimate_external_field = true\nexternal_field_sigma_nT = 15.0\nexternal_field_tau_h = 3.0")))
+        extra="external_field.estimate = true\nexternal_field.sigma_nT = 15.0\nexternal_field.tau_h = 3.0")))
     lay = b.layout
     assert lay.n == b0.layout.n + 1 and lay.q == b0.layout.q + 1
     assert b.P0[lay.external, lay.external][0, 0] == pytest.approx(15.0**2) and b.x0[lay.external][0] == 0.0
-    assert parse_scenario(_SCEN.format(extra="estimate_external_field = true")).filter.L == b0.layout.L + 2
-    for bad, key in (("external_field_sigma_nT = 0.0", "filter.external_field_sigma_nT"),
-                     ("external_field_tau_h = -1.0", "filter.external_field_tau_h"),
-                     ("external_field_induction = 3.0", "filter.external_field_induction"),
-                     ("estimate_external_field = 1", "filter.estimate_external_field")):
+    assert parse_scenario(_SCEN.format(extra="external_field.estimate = true")).filter.L == b0.layout.L + 2
+    for bad, key in (("external_field.sigma_nT = 0.0", "filter.external_field.sigma_nT"),
+                     ("external_field.tau_h = -1.0", "filter.external_field.tau_h"),
+                     ("external_field.induction = 3.0", "filter.external_field.induction"),
+                     ("external_field.estimate = 1", "filter.external_field.estimate")):
         with pytest.raises(ConfigError) as e:
             parse_scenario(_SCEN.format(extra=bad))
         assert e.value.key == key
@@ -107,7 +107,7 @@ def test_scenario_builds_the_state_and_rejects_bad_values() -> None:
 
 def _bundle() -> object:
     return build_filter(parse_scenario(_SCEN.format(
-        extra="estimate_external_field = true\nexternal_field_sigma_nT = 20.0\nexternal_field_tau_h = 6.0")))
+        extra="external_field.estimate = true\nexternal_field.sigma_nT = 20.0\nexternal_field.tau_h = 6.0")))
 
 
 def test_process_model_is_an_exact_gauss_markov_step() -> None:
@@ -135,7 +135,7 @@ def test_process_model_is_an_exact_gauss_markov_step() -> None:
 
 @pytest.mark.parametrize("kind", ["scalar", "vector"])
 def test_measurement_adds_the_ring_current_and_its_jacobian_columns(kind: str) -> None:
-    extra = "estimate_external_field = true"
+    extra = "external_field.estimate = true"
     if kind == "vector":
         extra += '\nmeasurement = "vector"'
     b = build_filter(parse_scenario(_SCEN.format(extra=extra)))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -47,6 +48,16 @@ def minimal(**tables: dict[str, Any]) -> dict[str, Any]:
     d: dict[str, Any] = tomllib.loads(MINIMAL)
     for name, content in tables.items():
         d.setdefault(name, {}).update(content)
+    return d
+
+
+def with_value(table: str, key: str, value: Any) -> dict[str, Any]:
+    """The minimal document with ``key = value`` in ``table`` (dotted: ``filter.acquisition``; "": top)."""
+    d = minimal()
+    target = d
+    for part in filter(None, table.split(".")):
+        target = target.setdefault(part, {})
+    target[key] = value
     return d
 
 
@@ -242,6 +253,150 @@ def test_gate_inf_round_trips() -> None:
 
 
 # ------------------------------------------------------------------------------------------------
+# the sub-tables of [filter] and the flat spellings
+# ------------------------------------------------------------------------------------------------
+
+SUBTABLES = MINIMAL + """
+[filter]
+dynamics = "D"
+
+[filter.acquisition]
+enabled = true
+method = "ukf"
+arc_h = 3.0
+underweight = 2.0
+
+[filter.lock]
+monitor = false
+
+[filter.field_error]
+model = "off"
+degree = 2
+correction = "consider"
+
+[filter.external_field]
+estimate = true
+tau_h = 3.0
+
+[filter.step_detector]
+window = 12
+max_hold = 40
+"""
+
+#: The same filter in the flat spellings (attribute names).
+FLAT = {"dynamics": "D", "acquisition": True, "acquisition_method": "ukf", "acquisition_arc_h": 3.0,
+        "acquisition_underweight": 2.0, "lock_monitor": False, "field_model_error": "off",
+        "consider_field_degree": 2, "field_correction": "consider", "estimate_external_field": True,
+        "external_field_tau_h": 3.0, "step_window": 12, "step_max_hold": 40}
+
+
+def test_subtables_are_the_attributes() -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        s = parse_scenario(SUBTABLES)
+        assert parse_scenario(minimal(filter=FLAT)) == s  # a mapping: either spelling, no warning
+    assert s.filter == FilterSpec(**FLAT)
+    bodies = (("acquisition", 'enabled = true\nmethod = "ukf"\narc_h = 3.0\nunderweight = 2.0'),
+              ("lock", "monitor = false"),
+              ("field_error", 'model = "off"\ndegree = 2\ncorrection = "consider"'),
+              ("external_field", "estimate = true\ntau_h = 3.0"),
+              ("step_detector", "window = 12\nmax_hold = 40"))
+    dotted = MINIMAL + '[filter]\ndynamics = "D"\n' + "".join(
+        f"{sub}.{line}\n" for sub, body in bodies for line in body.splitlines())
+    assert parse_scenario(dotted) == s  # dotted keys in [filter] are the same table
+
+
+def test_writer_uses_the_subtables_and_to_dict_the_flat_spellings() -> None:
+    s = parse_scenario(SUBTABLES)
+    text = s.to_toml()
+    for sub in ("acquisition", "lock", "field_error", "external_field", "step_detector"):
+        assert f"\n[filter.{sub}]\n" in text
+    assert "\narc_h = 3.0\n" in text and "acquisition_arc_h" not in text and "step_window" not in text
+    assert text.index("\n[filter]\n") < text.index("\n[filter.acquisition]\n")
+    d = s.to_dict()["filter"]
+    assert d["acquisition_arc_h"] == 3.0 and d["acquisition"] is True and "arc_h" not in d
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert parse_scenario(text) == s and parse_scenario(s.to_dict()) == s
+
+
+@pytest.mark.parametrize(
+    ("line", "message"),
+    [
+        ("acquisition_arc_h = 3.0", r"filter\.acquisition_arc_h is deprecated: write arc_h in "
+                                    r"\[filter\.acquisition\] \(or acquisition\.arc_h in \[filter\]\)"),
+        ("acquisition = false", r"filter\.acquisition = true\|false is deprecated: write enabled in "
+                                r"\[filter\.acquisition\]"),
+        ("step_window = 10", r"filter\.step_window is deprecated: write window in \[filter\.step_detector\]"),
+        ("consider_field_degree = 2", r"filter\.consider_field_degree is deprecated: write degree in "
+                                      r"\[filter\.field_error\]"),
+        ("estimate_external_field = true", r"filter\.estimate_external_field is deprecated: write estimate "
+                                           r"in \[filter\.external_field\]"),
+        ("lock_nis_max = 3.0", r"filter\.lock_nis_max is deprecated: write nis_max in \[filter\.lock\]"),
+    ],
+)
+def test_flat_spelling_in_a_file_is_deprecated(tmp_path: Path, line: str, message: str) -> None:
+    text = MINIMAL + "[filter]\n" + line + "\n"
+    with pytest.warns(DeprecationWarning, match="^test.toml: " + message) as record:
+        s = parse_scenario(text, source="test.toml")
+    assert len(record) == 1
+    name = line.split(" = ")[0]
+    assert getattr(s.filter, name) == tomllib.loads(line)[name]
+    p = tmp_path / "flat.toml"
+    p.write_text(text, encoding="utf-8")
+    with pytest.warns(DeprecationWarning, match=message):
+        assert load_scenario(p) == s
+
+
+def test_a_key_given_both_ways_is_an_error() -> None:
+    exc = config_error(MINIMAL + "[filter]\nacquisition_arc_h = 2.0\n[filter.acquisition]\narc_h = 3.0\n")
+    assert exc.key == "filter.acquisition_arc_h"
+    assert "given twice, as filter.acquisition_arc_h and as filter.acquisition.arc_h" in str(exc)
+    assert config_error(minimal(filter={"step_window": 3, "step_detector": {"window": 4}})).key == \
+        "filter.step_window"
+
+
+def test_subtable_errors_name_the_dotted_key() -> None:
+    exc = config_error(MINIMAL + "[filter.acquisition]\narc = 3.0\n")
+    assert exc.key == "filter.acquisition.arc"
+    assert "filter.acquisition.arc: unknown key (did you mean 'arc_h'?); allowed: arc_h, chi2_max, " \
+        in str(exc)
+    exc = config_error(minimal(filter={"lock": 3}))
+    assert exc.key == "filter.lock" and "filter.lock = 3: expected a table [filter.lock]" in str(exc)
+    exc = config_error(minimal(filter={"acquisition": {"arc_h": {"x": 1}}}))
+    assert exc.key == "filter.acquisition.arc_h" and "expected a value, not a table" in str(exc)
+    with pytest.raises(ConfigError, match=r"filter\.acquisition\.arc_h = 0\.0: must be in \[0\.05, 48\]"):
+        FilterSpec(acquisition_arc_h=0.0)
+
+
+def test_an_error_names_the_key_as_the_table_spells_it() -> None:
+    exc = config_error(minimal(filter={"acquisition_arc_h": 0.0}))
+    assert exc.key == "filter.acquisition_arc_h"
+    assert "test.toml: filter.acquisition_arc_h = 0.0: must be in [0.05, 48]" in str(exc)
+    exc = config_error(minimal(filter={"acquisition": {"arc_h": 0.0}}))
+    assert exc.key == "filter.acquisition.arc_h" and "filter.acquisition.arc_h = 0.0" in str(exc)
+    exc = config_error(minimal(filter={"acquisition": "yes"}))
+    assert exc.key == "filter.acquisition"
+    assert "filter.acquisition = 'yes': expected true or false" in str(exc)
+    exc = config_error(MINIMAL + "[filter]\nacquisition_kappa = -36.0\n")
+    assert exc.key == "filter.acquisition_kappa" and "L + kappa must be > 0 (L = 36)" in str(exc)
+
+
+@pytest.mark.parametrize(("dynamics", "bias", "external", "degree", "rotation"),
+                         [("A", "none", False, 0, False), ("E", "xyz", True, 4, True),
+                          ("D", "x", False, 2, True)])
+def test_state_dimensions_are_the_layout(dynamics: str, bias: str, external: bool, degree: int,
+                                         rotation: bool) -> None:
+    from hil.estimation.state_layout import StateLayout
+
+    f = FilterSpec(dynamics=dynamics, estimate_bias=bias, estimate_external_field=external,
+                   consider_field_degree=degree, field_rotation=rotation)
+    lay = StateLayout.for_filter(dynamics, bias, degree, external, rotation)
+    assert (f.state_dim, f.process_noise_dim, f.L) == (lay.n, lay.q, lay.L)
+    assert lay.n == len(lay.state_labels) and lay.q == len(lay.noise_labels)
+
+
+# ------------------------------------------------------------------------------------------------
 # errors
 # ------------------------------------------------------------------------------------------------
 
@@ -306,6 +461,9 @@ def test_bad_enum_names_allowed_values(table: str, key: str, value: str, allowed
         ("sensor", "bias_nT", [1.0, 2.0], "expected a list of 3 numbers"),
         ("sensor", "bias_nT", [1.0, "a", 2.0], "sensor.bias_nT[1]"),
         ("filter", "acquisition", 1, "expected true or false"),
+        ("filter.acquisition", "enabled", 1, "expected true or false"),
+        ("filter.field_error", "model", "on", "allowed derived, off"),
+        ("filter.external_field", "sigma_nT", [1.0], "expected a number"),
         ("filter", "dynamics", 5, "allowed A, B, C, D, E"),
         ("filter", "kappa", {"a": 1}, "expected a value, not a table"),
         ("filter", "process_noise_acc_rsw_m_s2", 1e-5, "expected a list of 3 numbers"),
@@ -313,10 +471,7 @@ def test_bad_enum_names_allowed_values(table: str, key: str, value: str, allowed
     ],
 )
 def test_wrong_type(table: str, key: str, value: Any, expect: str) -> None:
-    doc = minimal() if not table else minimal(**{table: {key: value}})
-    if not table:
-        doc[key] = value
-    exc = config_error(doc)
+    exc = config_error(with_value(table, key, value))
     assert exc.key is not None and exc.key.startswith(f"{table}.{key}" if table else key)
     assert expect in str(exc)
 
@@ -335,17 +490,16 @@ def test_wrong_type(table: str, key: str, value: Any, expect: str) -> None:
         ("filter", "measurement_noise_nT", 0.0, "must be in (0, 100000]"),
         ("filter", "kappa", -36.0, "L + kappa must be > 0 (L = 36)"),
         ("filter", "gate_nis", 0.0, "must be in (0, inf)"),
-        ("filter", "acquisition_underweight", 0.5, "must be in [1, 1e+06]"),
+        ("filter.acquisition", "underweight", 0.5, "must be in [1, 1e+06]"),
+        ("filter.acquisition", "arc_h", 0.0, "must be in [0.05, 48], finite"),
+        ("filter.step_detector", "window", -1, "integer in [0, 10000]"),
         ("filter", "gravity_degree", 71, "integer in [0, 70]"),
         ("truth", "gravity_degree", 10**30, "integer in [0, 70]"),
         ("truth", "crustal_amplitude_nT", 10**400, "out of range"),
     ],
 )
 def test_out_of_range(table: str, key: str, value: Any, expect: str) -> None:
-    doc = minimal() if not table else minimal(**{table: {key: value}})
-    if not table:
-        doc[key] = value
-    exc = config_error(doc)
+    exc = config_error(with_value(table, key, value))
     assert exc.key == (f"{table}.{key}" if table else key)
     assert expect in str(exc)
 
@@ -393,7 +547,8 @@ def test_orbit_shape_errors() -> None:
         ({"dynamics": "B", "gravity_order": 3}, "filter.gravity_order"),
         ({"bstar_bounds": [0.1, 0.01]}, "filter.bstar_bounds"),
         ({"bstar0": 2.0}, "filter.bstar0"),
-        ({"acquisition_kappa": -36.0}, "filter.acquisition_kappa"),
+        ({"acquisition": {"kappa": -36.0}}, "filter.acquisition.kappa"),
+        ({"step_detector": {"window": 10, "release_sigma": 5.0}}, "filter.step_detector.release_sigma"),
     ],
 )
 def test_cross_key_errors(filter_table: dict[str, Any], key: str) -> None:
@@ -460,7 +615,8 @@ def test_parse_rejects_other_types() -> None:
 _KNOWN_KEYS = sorted(
     {f.metadata.get("toml", f.name) for f in dataclasses.fields(Scenario)}
     | {f.name for cls in (OrbitSpec, FilterSpec, SensorSpec) for f in dataclasses.fields(cls)}
-    | {"cd", "cr", "field_model", "rtol", "3-L"}
+    | {"cd", "cr", "field_model", "rtol", "3-L", "acquisition", "lock", "field_error", "external_field",
+       "step_detector", "enabled", "arc_h", "window", "estimate", "model"}
 )
 _keys = st.one_of(st.sampled_from(_KNOWN_KEYS), st.text(max_size=12))
 _scalars = st.one_of(
@@ -497,11 +653,13 @@ def test_fuzz_random_documents(doc: dict[str, Any]) -> None:
 
 
 @_FUZZ
-@given(st.sampled_from(["", "orbit", "spacecraft", "truth", "sensor", "filter"]), _keys, _values,
-       st.sampled_from([TABLE2, MAGSAT]))
+@given(st.sampled_from(["", "orbit", "spacecraft", "truth", "sensor", "filter", "filter.acquisition",
+                        "filter.step_detector"]), _keys, _values, st.sampled_from([TABLE2, MAGSAT]))
 def test_fuzz_one_key_of_an_example(table: str, key: str, value: Any, path: Path) -> None:
     doc = tomllib.loads(path.read_text(encoding="utf-8"))
-    target = doc if not table else doc[table]
+    target = doc
+    for part in filter(None, table.split(".")):
+        target = target.setdefault(part, {})
     target[key] = value
     _parse_or_config_error(doc)
 

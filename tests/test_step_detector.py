@@ -182,13 +182,14 @@ def test_scenario_keys_validate_and_build_the_detector() -> None:
     from hil.estimation.setup import build_filter
 
     with pytest.raises(ConfigError) as e:
-        parse_scenario(_SCEN.format(extra="step_window = 10\nstep_release_sigma = 5.0"))
-    assert e.value.key == "filter.step_release_sigma"
+        parse_scenario(_SCEN.format(extra="step_detector.window = 10\nstep_detector.release_sigma = 5.0"))
+    assert e.value.key == "filter.step_detector.release_sigma"
     with pytest.raises(ConfigError) as e:
-        parse_scenario(_SCEN.format(extra="step_window = -1"))
-    assert e.value.key == "filter.step_window"
+        parse_scenario(_SCEN.format(extra="step_detector.window = -1"))
+    assert e.value.key == "filter.step_detector.window"
     assert build_filter(parse_scenario(_SCEN.format(extra=""))).filter.step_detector is None
-    b = build_filter(parse_scenario(_SCEN.format(extra="step_window = 12\nstep_max_hold = 40")))
+    b = build_filter(parse_scenario(_SCEN.format(extra="step_detector.window = 12\n"
+                                                       "step_detector.max_hold = 40")))
     det = b.filter.step_detector
     assert det is not None and det.config == StepConfig(window=12, max_hold=40)
 
@@ -197,7 +198,7 @@ def test_pipeline_disarms_the_detector_while_acquiring() -> None:
     from hil.estimation.setup import build_filter
     from hil.pipeline import Pipeline
 
-    sc = parse_scenario(_SCEN.format(extra="step_window = 10\nacquisition = true"))
+    sc = parse_scenario(_SCEN.format(extra="step_detector.window = 10\nacquisition.enabled = true"))
     p = Pipeline(build_filter(sc), sc)
     assert p.acquiring and p.filter.step_detector is not None and not p.filter.step_detector.armed
     p.modes.mode = "tracking"

@@ -40,6 +40,7 @@ from dataclasses import dataclass
 
 from hil.errors import ConfigError
 from hil.geomag.low_degree import MAX_DEGREE, coefficient_labels
+from hil.scenario import state_dimensions
 
 __all__ = ["StateLayout"]
 
@@ -142,8 +143,13 @@ class StateLayout:
 
     @property
     def n(self) -> int:
-        """State dimension n (consider parameters included)."""
-        return 6 + int(self.has_bstar) + self.n_bias + self.n_external + self.n_consider + self.n_rotation
+        """State dimension n (consider parameters included; :func:`hil.scenario.state_dimensions`)."""
+        return self._dimensions[0]
+
+    @property
+    def _dimensions(self) -> tuple[int, int]:
+        return state_dimensions(has_bstar=self.has_bstar, n_bias=self.n_bias, n_external=self.n_external,
+                                n_field=self.n_field)
 
     # ------------------------------------------------------------------ noise
     @property
@@ -174,8 +180,8 @@ class StateLayout:
 
     @property
     def q(self) -> int:
-        """Process-noise dimension q."""
-        return 3 + int(self.has_bstar) + self.n_bias + self.n_external
+        """Process-noise dimension q (:func:`hil.scenario.state_dimensions`)."""
+        return self._dimensions[1]
 
     @property
     def L(self) -> int:
