@@ -19,7 +19,7 @@ import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
-from hil.errors import ConfigError, HilError
+from hil.errors import ConfigError, HilError, show_scenario_deprecations
 
 #: ``--faults`` help text (the syntax of firmware_sim.faults.FaultSpec.parse).
 FAULTS_HELP = ("fault injection, comma-separated key=value: drop|dup|reorder|crc|dlc|unknown|nan|sat=P or "
@@ -131,6 +131,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    show_scenario_deprecations("firmware-sim")
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:

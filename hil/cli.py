@@ -16,7 +16,7 @@ import importlib.util
 import sys
 from collections.abc import Sequence
 
-from hil.errors import ConfigError, HilError
+from hil.errors import ConfigError, HilError, show_scenario_deprecations
 
 #: subcommand modules, in the order ``hil --help`` lists them.
 COMMAND_MODULES = (
@@ -47,6 +47,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    show_scenario_deprecations("hil")
     parser = build_parser()
     args = parser.parse_args(argv)
     if getattr(args, "func", None) is None:

@@ -6,6 +6,10 @@ Messages say what is wrong and how to fix it.  Command-line entry points map
 
 from __future__ import annotations
 
+import sys
+import warnings
+from typing import TextIO
+
 
 class HilError(Exception):
     """Root of every error raised on purpose by magnav-hil."""
@@ -32,3 +36,30 @@ class TransportError(HilError):
 
 class EstimationError(HilError):
     """The filter cannot go on (e.g. a covariance that cannot be repaired)."""
+
+
+class ScenarioDeprecationWarning(DeprecationWarning):
+    """A scenario key spelled the old way (a flat ``[filter]`` key that now sits in a sub-table)."""
+
+
+def show_scenario_deprecations(prog: str, stream: TextIO | None = None) -> None:
+    """Let a command-line tool show :class:`ScenarioDeprecationWarning` (Python hides deprecation
+    warnings outside ``__main__``), once per message, as ``prog: warning: message`` on stderr."""
+    warnings.simplefilter("once", ScenarioDeprecationWarning)
+    shown = warnings.showwarning
+    if getattr(shown, "scenario_deprecations", False):
+        return
+
+    def show(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+             file: TextIO | None = None, line: str | None = None) -> None:
+        if issubclass(category, ScenarioDeprecationWarning):
+            (stream or sys.stderr).write(f"{prog}: warning: {message}\n")
+        else:
+            shown(message, category, filename, lineno, file, line)
+
+    show.scenario_deprecations = True  # type: ignore[attr-defined]
+    warnings.showwarning = show
+
+
+__all__ = ["HilError", "ConfigError", "DataError", "TransportError", "EstimationError",
+           "ScenarioDeprecationWarning", "show_scenario_deprecations"]

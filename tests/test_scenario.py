@@ -348,6 +348,27 @@ def test_flat_spelling_in_a_file_is_deprecated(tmp_path: Path, line: str, messag
         assert load_scenario(p) == s
 
 
+def test_the_command_line_shows_the_deprecation_once_per_file(tmp_path: Path) -> None:
+    """Python hides DeprecationWarning outside __main__: the CLIs show the scenario's own, as a line."""
+    import io
+
+    from hil.errors import show_scenario_deprecations
+
+    p = tmp_path / "flat.toml"
+    p.write_text(MINIMAL + "[filter]\nacquisition_arc_h = 3.0\n", encoding="utf-8")
+    err = io.StringIO()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # as outside __main__: hidden unless the CLI says otherwise
+        show_scenario_deprecations("hil", stream=err)
+        show_scenario_deprecations("hil", stream=err)  # idempotent
+        load_scenario(p)
+        load_scenario(p)
+        warnings.warn("another library's deprecation", DeprecationWarning, stacklevel=1)
+    lines = err.getvalue().splitlines()
+    assert lines == [f"hil: warning: {p}: filter.acquisition_arc_h is deprecated: write arc_h in "
+                     "[filter.acquisition] (or acquisition.arc_h in [filter])"]
+
+
 def test_a_key_given_both_ways_is_an_error() -> None:
     exc = config_error(MINIMAL + "[filter]\nacquisition_arc_h = 2.0\n[filter.acquisition]\narc_h = 3.0\n")
     assert exc.key == "filter.acquisition_arc_h"

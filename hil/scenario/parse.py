@@ -22,7 +22,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from hil.errors import ConfigError
+from hil.errors import ConfigError, ScenarioDeprecationWarning
 from hil.scenario.schema import Table, TableLayout, dotted_key, key_of, layout, show
 from hil.scenario.specs import Scenario
 
@@ -168,7 +168,7 @@ def parse_scenario(text_or_dict: str | bytes | Mapping[str, Any], source: str = 
     """
     scenario, notes = _parse(text_or_dict, source)
     for note in notes:
-        warnings.warn(note, DeprecationWarning, stacklevel=2)
+        warnings.warn(note, ScenarioDeprecationWarning, stacklevel=2)
     return scenario
 
 
@@ -181,5 +181,5 @@ def load_scenario(path: str | Path) -> Scenario:
         raise ConfigError(f"{p}: cannot read scenario file ({exc.strerror or exc})") from None
     scenario, notes = _parse(raw, str(p))
     for note in notes:
-        warnings.warn(note, DeprecationWarning, stacklevel=2)
+        warnings.warn(note, ScenarioDeprecationWarning, stacklevel=2)
     return scenario
