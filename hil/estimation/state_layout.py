@@ -75,13 +75,13 @@ class StateLayout:
         if self.n_consider not in _N_BY_DEGREE.values():
             raise ConfigError(f"n_consider must be D (D + 2) for a degree D ≤ {_MAX_CORRECTION_DEGREE}, "
                               f"got {self.n_consider!r}",
-                              key="filter.consider_field_degree")
+                              key="filter.field_error.degree")
         if self.n_rotation not in (0, 1):
             raise ConfigError(f"n_rotation must be 0 or 1, got {self.n_rotation!r}",
-                              key="filter.field_rotation")
+                              key="filter.field_error.rotation")
         if self.n_external not in (0, 1):
             raise ConfigError(f"n_external must be 0 or 1, got {self.n_external!r}",
-                              key="filter.estimate_external_field")
+                              key="filter.external_field.estimate")
         object.__setattr__(self, "has_bstar", bool(self.has_bstar))
 
     # ------------------------------------------------------------------ state
@@ -225,6 +225,6 @@ class StateLayout:
         if nc is None:
             raise ConfigError(f"consider_field_degree = {consider_field_degree!r}: allowed 0 to "
                               f"{_MAX_CORRECTION_DEGREE}",
-                              key="filter.consider_field_degree")
+                              key="filter.field_error.degree")
         return cls(has_bstar=dynamics.upper() in ("D", "E"), n_bias=nb, n_consider=nc,
                    n_external=int(bool(estimate_external_field)), n_rotation=int(bool(field_rotation)))

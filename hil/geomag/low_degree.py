@@ -77,7 +77,7 @@ def n_coefficients(degree: int) -> int:
     for :data:`MAX_DEGREE`."""
     if not isinstance(degree, int | np.integer) or not 1 <= degree <= MAX_DEGREE:
         raise ConfigError(f"low-degree basis: degree must be 1 to {MAX_DEGREE}, got {degree!r}",
-                          key="filter.consider_field_degree")
+                          key="filter.field_error.degree")
     return degree * (degree + 2)
 
 
