@@ -217,16 +217,16 @@ def test_attitude_binding_equals_quat_to_matrix() -> None:
 
 def test_smoother_on_the_compiled_history_matches_the_reference(scenario: Scenario) -> None:
     """The cross-covariances the compiled predict records give the reference's RTS smoother track."""
-    from hil.bench import _load_samples, _prepared_inputs, bench_scenario
+    from hil.bench import bench_scenario, load_samples, prepared_inputs
     from hil.estimation.smoother import UnscentedRTSSmoother
 
     sc = bench_scenario(scenario, "ukf")
-    samples = _load_samples(REC / "frames.log", 60)
+    samples = load_samples(REC / "frames.log", 60)
     tracks = {}
     for impl in ("reference", "compiled"):
         b = build_filter(sc, implementation=impl)
         b.filter.record_history = True
-        t, y, q = _prepared_inputs(b, samples)
+        t, y, q = prepared_inputs(b, samples)
         for k in range(len(t)):
             b.filter.predict(t[k])
             b.filter.update(y[k], t[k], model=b.measurement.for_sample(q[k]))

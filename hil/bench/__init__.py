@@ -108,7 +108,13 @@ from hil.bench.figures import (
     machine_info,
     met,
 )
-from hil.bench.filters import bench_scenario, default_filter_scenario, filter_costs
+from hil.bench.filters import (
+    bench_scenario,
+    default_filter_scenario,
+    filter_costs,
+    load_samples,
+    prepared_inputs,
+)
 from hil.bench.offline import estimate_timing, short_recording
 from hil.bench.report import PAGE_FIXED_TEXT, format_table, render_page, verdict, write_page
 from hil.bench.service import service_bench
@@ -126,6 +132,8 @@ __all__ = [
     "estimate_timing",
     "filter_costs",
     "format_table",
+    "load_samples",
+    "prepared_inputs",
     "load_result",
     "machine_info",
     "measuring_command",

@@ -11,7 +11,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-__all__ = ["bench_scenario", "default_filter_scenario", "filter_costs"]
+__all__ = ["bench_scenario", "default_filter_scenario", "filter_costs", "load_samples", "prepared_inputs"]
 
 
 def bench_scenario(scenario: Any, kind: str) -> Any:
@@ -34,7 +34,7 @@ def default_filter_scenario(scenario: Any) -> Any:
     return replace(scenario, filter=f)
 
 
-def _load_samples(frames_path: Path, n: int) -> list[Any]:
+def load_samples(frames_path: Path, n: int) -> list[Any]:
     """The first ``n`` samples the codec accepts from a ``frames.log``."""
     from hil.can.codec import MagSample, SampleAssembler
     from hil.io.frames_source import iter_frames
@@ -50,7 +50,7 @@ def _load_samples(frames_path: Path, n: int) -> list[Any]:
     return out[:n]
 
 
-def _prepared_inputs(bundle: Any, samples: Sequence[Any]) -> tuple[list[float], list[Any], list[Any]]:
+def prepared_inputs(bundle: Any, samples: Sequence[Any]) -> tuple[list[float], list[Any], list[Any]]:
     import numpy as np
 
     t = bundle.t_s_from_unix(np.array([s.t_unix_utc_s for s in samples])).tolist()
@@ -63,7 +63,7 @@ def _time_ours(bundle: Any, samples: Sequence[Any]) -> tuple[float, float, Any]:
     """(mean µs per update over the pass, median µs, final x) of one pass of our filter."""
     import numpy as np
 
-    t, y, q = _prepared_inputs(bundle, samples)
+    t, y, q = prepared_inputs(bundle, samples)
     f, meas = bundle.filter, bundle.measurement
     per = np.empty(len(t))
     clock = time.perf_counter_ns
@@ -124,7 +124,7 @@ def _time_filterpy(bundle: Any, samples: Sequence[Any], models: str = "ours") ->
     Qa[n:, n:] = Qw
     fp.Q = Qa
     fp.R = np.asarray(meas.measurement_noise_cov(0.0), dtype=float).reshape(1, 1)
-    t, y, qs = _prepared_inputs(bundle, samples)
+    t, y, qs = prepared_inputs(bundle, samples)
     per = np.empty(len(t))
     clock = time.perf_counter_ns
     t_prev = 0.0
@@ -158,7 +158,7 @@ def filter_costs(rec_dir: str | Path, n_samples: int = 300, repeats: int = 3,
 
     d = Path(rec_dir)
     base = load_scenario(d / "scenario.toml")
-    samples = _load_samples(d / "frames.log", n_samples)
+    samples = load_samples(d / "frames.log", n_samples)
     scen = {k: bench_scenario(base, k) for k in ("ukf", "ekf")}
     scen["ukf_default"] = default_filter_scenario(base)
     impls = {"ukf": ("ukf", "compiled"), "ekf": ("ekf", "compiled"),

@@ -196,7 +196,8 @@ class StepConfig:
 
     def __post_init__(self) -> None:
         if self.window < 0:
-            raise ConfigError(f"step window must be ≥ 0, got {self.window!r}", key="filter.step_detector.window")
+            raise ConfigError(f"step window must be ≥ 0, got {self.window!r}",
+                              key="filter.step_detector.window")
         if not (math.isfinite(self.threshold_sigma) and self.threshold_sigma > 0.0):
             raise ConfigError(f"step threshold must be a positive number, got {self.threshold_sigma!r}",
                               key="filter.step_detector.threshold_sigma")
@@ -204,7 +205,8 @@ class StepConfig:
             raise ConfigError(f"step release {self.release_sigma!r} must be in [0, threshold "
                               f"{self.threshold_sigma!r})", key="filter.step_detector.release_sigma")
         if self.max_hold < 1:
-            raise ConfigError(f"step max_hold must be ≥ 1, got {self.max_hold!r}", key="filter.step_detector.max_hold")
+            raise ConfigError(f"step max_hold must be ≥ 1, got {self.max_hold!r}",
+                              key="filter.step_detector.max_hold")
 
 
 class StepDetector:
