@@ -21,6 +21,9 @@ import pytest
 from hil.bench import BENCH_KEYS, format_table
 from hil.cli import main as hil_main
 
+#: Processes and networks end to end: not in ``pytest -m "not slow"`` (docs/guide/testing.md).
+pytestmark = pytest.mark.slow
+
 SERVICE_KEYS = ("service_frames_per_s", "service_frames_lost", "latency_p50_ms", "latency_p99_ms")
 
 

@@ -43,6 +43,9 @@ from conftest import (
 from hil.cli import main
 from hil.io.mcap_sink import read_mcap
 
+#: Processes and networks end to end: not in ``pytest -m "not slow"`` (docs/guide/testing.md).
+pytestmark = pytest.mark.slow
+
 #: The subscriber process: records every state (seq, time tag, r, v) it gets over zenoh; writes
 #: ``<out>.ready`` once the estimator's liveliness token is seen; once it has ``n`` states (or at
 #: SIGTERM) it asks the queryable for the latest state and writes ``<out>`` (JSON).

@@ -36,6 +36,9 @@ from conftest import (
 
 from hil.io.mcap_sink import read_mcap
 
+#: Processes and networks end to end: not in ``pytest -m "not slow"`` (docs/guide/testing.md).
+pytestmark = pytest.mark.slow
+
 #: Frame indices (of the clean stream, 5 per sample) and sample indices, far apart.  Sample 200's
 #: frames are 1000..1004, so reorder=@1001 swaps its 2nd and 3rd frame.
 SPEC = ("drop=@502,dup=@753,reorder=@1001,crc=@1252,dlc=@1503,unknown=@1750,nan=@120,sat=@170,"

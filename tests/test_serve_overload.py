@@ -21,10 +21,14 @@ import time
 from pathlib import Path
 from typing import Any
 
+import pytest
 from conftest import PY, Bus, Procs, free_port, make_recording, play, start_serve, wait_exit, wait_for
 
 from hil.io.mcap_sink import read_mcap
 from hil.io.zenoh_io import ZenohWatcher, zenoh_config
+
+#: Processes and networks end to end: not in ``pytest -m "not slow"`` (docs/guide/testing.md).
+pytestmark = pytest.mark.slow
 
 SC = "overload-600km"
 #: 3 h at 12 s: 901 samples of 5 frames.

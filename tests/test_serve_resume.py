@@ -42,6 +42,9 @@ from conftest import (
 from hil.errors import DataError
 from hil.io.mcap_sink import read_mcap
 
+#: Processes and networks end to end: not in ``pytest -m "not slow"`` (docs/guide/testing.md).
+pytestmark = pytest.mark.slow
+
 #: ~450 frames/s: a 451-sample replay lasts about 5 s, long enough to act in the middle of it.
 SLOW = 1000.0
 SNAP_EVERY = 50

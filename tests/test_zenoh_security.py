@@ -44,6 +44,9 @@ from conftest import (
 from hil.errors import TransportError
 from hil.io.mcap_sink import read_mcap
 
+#: Processes and networks end to end: not in ``pytest -m "not slow"`` (docs/guide/testing.md).
+pytestmark = pytest.mark.slow
+
 x509 = pytest.importorskip("cryptography.x509")
 import zenoh  # noqa: E402
 from cryptography.hazmat.primitives import hashes, serialization  # noqa: E402
