@@ -31,15 +31,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hil.errors import EstimationError
+from hil.estimation.filter_records import FilterHistory, FilterState, PredictRecord, UpdateResult
+from hil.estimation.gated_filter import GatedFilter
 from hil.estimation.gating import GateConfig
 from hil.estimation.sigma_points import robust_cholesky
-from hil.estimation.ukf import (
-    FilterHistory,
-    FilterState,
-    PredictRecord,
-    UpdateResult,
-    _GatedFilter,
-)
 
 FloatArray = NDArray[np.float64]
 
@@ -79,7 +74,7 @@ class LinearisedMeasurementModel(Protocol):
         ...
 
 
-class ExtendedKalmanFilter(_GatedFilter):
+class ExtendedKalmanFilter(GatedFilter):
     """EKF: same state, gate, underweighting, history and result records as the UKF.
 
     Parameters as :class:`~hil.estimation.ukf.UnscentedKalmanFilter` minus the sigma-point ones.

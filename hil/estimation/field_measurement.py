@@ -53,6 +53,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 from numba import njit
@@ -83,6 +84,9 @@ FloatArray = NDArray[np.float64]
 _PREP_CACHE_SIZE = 32
 #: Sample times whose Gauss coefficients are interpolated together on a miss (see module docstring).
 _PREP_AHEAD = 100
+#: The ring-current axis the kernels get without a ring-current state.
+_NO_AXIS = np.zeros(3)
+_NO_AXIS.setflags(write=False)
 
 
 @njit(cache=True)
@@ -388,6 +392,38 @@ class FieldMeasurementModel:
             b = field_itrf_nT(r_itrf, self._rot[0], self._rot[1], self.igrf.nmax)
             parts.append(b[..., None, :])
         return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=-2)
+
+    def kernel_inputs(self, t_s: float, gradient: bool) -> tuple[Any, ...] | None:
+        """What the compiled filter kernels (:mod:`hil.estimation.compiled`) need at ``t_s``, or None when
+        this model needs the reference code (field-model corrections without compiled tables or with a
+        Jacobian, no attitude bound where one is needed).
+
+        ``(M, A, cb, cg, i_bias, n_bias_obs, i_ext, axis, q, vector, corrections)``: M (3, 3) J2000→ITRF,
+        A (3, 3) the attitude body ← J2000 (None without one), the synthesis coefficients ``cb`` and (with
+        ``gradient``) ``cg``, the first bias state and how many biases u contains, the ring-current state
+        (−1: none) with its unit ITRF dipole axis (zeros without) and induction ratio, whether h is the
+        vector, and the :class:`CorrectionTables` (None without corrections).
+        """
+        tab = self._ctab
+        if self._corrections and (tab is None or gradient):
+            return None
+        lay = self.layout
+        if gradient:
+            M, cb, cg = self.prepared(t_s)
+        else:
+            M, cb = self.prepared_field(t_s)
+            cg = None
+        if self._uses_attitude:
+            A = self._A
+            if A is None:
+                return None
+        else:
+            A = None
+        n_obs = lay.n_bias if (self._uses_bias or (self._vector and lay.n_bias > 0)) else 0
+        axis = self._ext_axis
+        i_ext = lay.external_start if axis is not None else -1
+        return (M, A, cb, cg, lay.bias_start, n_obs, i_ext, _NO_AXIS if axis is None else axis, self._ext_q,
+                bool(self._vector), tab)
 
     # ----------------------------------------------------------------- contract
     def measurement_noise_cov(self, t_s: float) -> FloatArray:

@@ -37,8 +37,9 @@ are *extrapolated exponentially with the scale height of the last (first) table 
   point ~1e5 m/s² of drag and blew up the whole sigma-point set.
 
 Hot path: :func:`harris_priester_kernel` is a numba kernel with all table arrays passed as
-arguments, callable from other ``@njit`` code; :func:`harris_priester_density_kg_m3` is the numpy
-front door.
+arguments, callable from other ``@njit`` code, over the point equations of
+:mod:`hil.physics.force_kernels` (which the filter's kernels call too); :func:`harris_priester_density_kg_m3`
+is the numpy front door.
 """
 
 from __future__ import annotations
@@ -53,6 +54,12 @@ import numpy.typing as npt
 from numba import njit
 
 from hil.errors import DataError
+from hil.physics.force_kernels import (
+    bulge_apex_xyz,
+    harris_priester_blend,
+    harris_priester_bounds,
+    harris_priester_cos2,
+)
 
 __all__ = [
     "HarrisPriesterTable",
@@ -174,7 +181,6 @@ def harris_priester_kernel(r_m: FloatArray, height_m: FloatArray, sun_m: FloatAr
     module docstring for the equations and the extrapolation outside the table.
     """
     n = r_m.shape[0]
-    k_last = h_nodes_m.shape[0] - 2
     m_sun = sun_m.shape[0]
     half_n = 0.5 * cos_exponent
     out = np.empty(n)
@@ -182,28 +188,13 @@ def harris_priester_kernel(r_m: FloatArray, height_m: FloatArray, sun_m: FloatAr
     for k in range(n):
         if k == 0 or m_sun > 1:
             j = k if m_sun > 1 else 0
-            sx, sy, sz = sun_m[j, 0], sun_m[j, 1], sun_m[j, 2]
-            sn = math.sqrt(sx * sx + sy * sy + sz * sz)
-            ex = (cos_lag * sx - sin_lag * sy) / sn
-            ey = (sin_lag * sx + cos_lag * sy) / sn
-            ez = sz / sn
+            ex, ey, ez = bulge_apex_xyz(sun_m[j, 0], sun_m[j, 1], sun_m[j, 2], cos_lag, sin_lag)
         h = height_m[k]
         if h < h_nodes_m[0]:
             h = h_nodes_m[0]
-        i = np.searchsorted(h_nodes_m, h, side="right") - 1
-        if i < 0:
-            i = 0
-        elif i > k_last:
-            i = k_last
-        dh = h - h_nodes_m[i]
-        rho_lo = math.exp(ln_rho_min[i] - dh * inv_h_min[i])
-        rho_hi = math.exp(ln_rho_max[i] - dh * inv_h_max[i])
-        rx, ry, rz = r_m[k, 0], r_m[k, 1], r_m[k, 2]
-        rn = math.sqrt(rx * rx + ry * ry + rz * rz)
-        c2 = 0.5 * (1.0 + (rx * ex + ry * ey + rz * ez) / rn)  # cos²(ψ/2)
-        if c2 < 0.0:
-            c2 = 0.0
-        out[k] = rho_lo + (rho_hi - rho_lo) * c2**half_n
+        _, rho_lo, rho_hi = harris_priester_bounds(h, h_nodes_m, ln_rho_min, ln_rho_max, inv_h_min, inv_h_max)
+        _, _, c2 = harris_priester_cos2(r_m[k, 0], r_m[k, 1], r_m[k, 2], ex, ey, ez)
+        out[k] = harris_priester_blend(rho_lo, rho_hi, c2**half_n)
     return out
 
 

@@ -16,13 +16,12 @@ date; using the J2000 z axis instead tilts ω⊕ by the precession since 2000 (�
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import numpy.typing as npt
 from numba import njit
 
 from hil.physics.constants import OMEGA_EARTH_RAD_S
+from hil.physics.force_kernels import corotating_drag
 
 __all__ = ["drag_acceleration_m_s2", "drag_kernel", "relative_wind_m_s"]
 
@@ -46,20 +45,18 @@ def relative_wind_m_s(r_j2000_m: npt.ArrayLike, v_j2000_m_s: npt.ArrayLike,
 @njit(cache=True)
 def drag_kernel(r_m: FloatArray, v_m_s: FloatArray, rho_kg_m3: FloatArray, bstar_m2_kg: FloatArray,
                 omega_rad_s: float) -> FloatArray:
-    """Numba kernel of :func:`drag_acceleration_m_s2`: r, v (N, 3), ρ (N,), B* (M,) M = 1 or N → (N, 3)."""
+    """Numba kernel of :func:`drag_acceleration_m_s2`: r, v (N, 3), ρ (N,), B* (M,) M = 1 or N → (N, 3)
+    (the point equation :func:`hil.physics.force_kernels.corotating_drag`)."""
     n = r_m.shape[0]
     mb = bstar_m2_kg.shape[0]
     out = np.empty((n, 3))
     for k in range(n):
-        wx = v_m_s[k, 0] + omega_rad_s * r_m[k, 1]
-        wy = v_m_s[k, 1] - omega_rad_s * r_m[k, 0]
-        wz = v_m_s[k, 2]
-        speed = math.sqrt(wx * wx + wy * wy + wz * wz)
         b = bstar_m2_kg[k] if mb > 1 else bstar_m2_kg[0]
-        c = -0.5 * b * rho_kg_m3[k] * speed
-        out[k, 0] = c * wx
-        out[k, 1] = c * wy
-        out[k, 2] = c * wz
+        ax, ay, az, _, _, _, _ = corotating_drag(r_m[k, 0], r_m[k, 1], v_m_s[k, 0], v_m_s[k, 1], v_m_s[k, 2],
+                                                 rho_kg_m3[k], b, omega_rad_s)
+        out[k, 0] = ax
+        out[k, 1] = ay
+        out[k, 2] = az
     return out
 
 

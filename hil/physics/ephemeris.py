@@ -46,6 +46,7 @@ from numba import njit
 
 from hil.errors import DataError
 from hil.physics.constants import ARCSEC_RAD, J2000_JD, JULIAN_CENTURY_D, OBLIQUITY_J2000_RAD
+from hil.physics.force_kernels import battin_third_body
 
 __all__ = [
     "DE421Ephemeris",
@@ -132,6 +133,14 @@ def _centuries(jd_tt: npt.ArrayLike) -> tuple[FloatArray, bool]:
     return np.ascontiguousarray(np.atleast_1d((jd - J2000_JD) / JULIAN_CENTURY_D)).ravel(), jd.ndim == 0
 
 
+def _series_position(kernel: Any, jd_tt: npt.ArrayLike) -> FloatArray:
+    """An analytical series ``kernel`` (Julian centuries TT (T,) → (T, 3) m) at ``jd_tt``: (3,) for a
+    scalar, else (T, 3)."""
+    t, scalar = _centuries(jd_tt)
+    r = kernel(t)
+    return r[0] if scalar else r
+
+
 def sun_position_j2000_m(jd_tt: npt.ArrayLike) -> FloatArray:
     """Geocentric Sun, analytical low-precision series (M&G eqs. 3.43–3.45), EME2000, metres.
 
@@ -150,9 +159,7 @@ def sun_position_j2000_m(jd_tt: npt.ArrayLike) -> FloatArray:
     Returns:
         (3,) for a scalar ``jd_tt``, else (T, 3).
     """
-    t, scalar = _centuries(jd_tt)
-    r = sun_kernel(t)
-    return r[0] if scalar else r
+    return _series_position(sun_kernel, jd_tt)
 
 
 def moon_position_j2000_m(jd_tt: npt.ArrayLike) -> FloatArray:
@@ -191,9 +198,7 @@ def moon_position_j2000_m(jd_tt: npt.ArrayLike) -> FloatArray:
     Returns:
         (3,) for a scalar ``jd_tt``, else (T, 3).
     """
-    t, scalar = _centuries(jd_tt)
-    r = moon_kernel(t)
-    return r[0] if scalar else r
+    return _series_position(moon_kernel, jd_tt)
 
 
 @njit(cache=True)
@@ -332,21 +337,18 @@ def _rz(a: float) -> FloatArray:
 
 @njit(cache=True)
 def third_body_kernel(r_sat_m: FloatArray, r_body_m: FloatArray, gm_m3_s2: float) -> FloatArray:
-    """Numba kernel of :func:`third_body_acceleration_m_s2`: r_sat (N, 3), r_body (3,) → (N, 3)."""
+    """Numba kernel of :func:`third_body_acceleration_m_s2`: r_sat (N, 3), r_body (3,) → (N, 3)
+    (the point equation :func:`hil.physics.force_kernels.battin_third_body`)."""
     n = r_sat_m.shape[0]
     out = np.empty((n, 3))
     sx, sy, sz = r_body_m[0], r_body_m[1], r_body_m[2]
     ss = sx * sx + sy * sy + sz * sz
     for k in range(n):
-        rx, ry, rz = r_sat_m[k, 0], r_sat_m[k, 1], r_sat_m[k, 2]
-        dx, dy, dz = sx - rx, sy - ry, sz - rz
-        d = math.sqrt(dx * dx + dy * dy + dz * dz)
-        q = (rx * (rx - 2.0 * sx) + ry * (ry - 2.0 * sy) + rz * (rz - 2.0 * sz)) / ss
-        fq = q * (3.0 + 3.0 * q + q * q) / (1.0 + (1.0 + q) ** 1.5)
-        c = -gm_m3_s2 / (d * d * d)
-        out[k, 0] = c * (rx + fq * sx)
-        out[k, 1] = c * (ry + fq * sy)
-        out[k, 2] = c * (rz + fq * sz)
+        ax, ay, az = battin_third_body(r_sat_m[k, 0], r_sat_m[k, 1], r_sat_m[k, 2], sx, sy, sz, ss, gm_m3_s2,
+                                       False)[:3]
+        out[k, 0] = ax
+        out[k, 1] = ay
+        out[k, 2] = az
     return out
 
 

@@ -1,0 +1,108 @@
+"""What the compiled predictions read from the process model: stage geometry by cadence, model arrays.
+
+:class:`StageArrays` holds the per-prediction geometry (J2000→ITRF matrices, Sun, Moon at the RK4
+stage times) in arrays by cadence: on a miss the stage times of the next ``ahead`` predictions at the
+same interval are looked up in one call of the shared
+:class:`~hil.estimation.orbit_process.EnvironmentCache`, whose values depend on the time alone, so
+they are exactly the reference's.  :class:`CompiledProcess` gathers once what the kernels of
+:mod:`hil.estimation.compiled_ukf` and :mod:`hil.estimation.compiled_ekf` need of an
+:class:`~hil.estimation.orbit_process.OrbitProcessModel` (its own force arrays, the layout tuple, the
+noise) and gives a prediction's kernel arguments.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from hil.estimation.orbit_process import EnvironmentCache, OrbitProcessModel, rk4_substeps
+
+__all__ = ["STAGE_TIMES_AHEAD", "CompiledProcess", "StageArrays"]
+
+FloatArray = NDArray[np.float64]
+
+#: Stage times a :class:`StageArrays` miss evaluates at most: the ``ahead`` predictions of a cadence up to
+#: 2 min at 6 s steps; a long one-off interval (a hand-over from the acquisition fit, a gap) looks ahead by
+#: fewer predictions, down to itself alone.
+STAGE_TIMES_AHEAD = 4096
+
+
+class StageArrays:
+    """Geometry at the RK4 stage times of predictions, in arrays, computed ``ahead`` predictions at a time.
+
+    ``get(t0_s, t1_s)`` → ``(nsub, h, ms (K, 3, 3), suns (K, 3), moons (K, 3))`` with K = 2·nsub + 1
+    the stage times ``t₀ + k h/2`` (:meth:`OrbitProcessModel.stage_environment`).  Keyed by the µs keys
+    of ``(t₀, t₁)`` and nsub (an interval a rounding longer than a multiple of the step gets one sub-step
+    more, so the same key with another nsub is another entry); a miss looks up the stage times of
+    ``(t₀ + j Δt, t₁ + j Δt)``, j < ``ahead``, Δt = t₁ − t₀, with this nsub in one
+    :meth:`EnvironmentCache.lookup` that evaluates only the stage times not cached yet (the values depend
+    on the time alone, so they are the reference's); j stops earlier when the stage times would exceed
+    :data:`STAGE_TIMES_AHEAD`.  At most ``4·ahead`` predictions are kept, the oldest dropped first.
+    """
+
+    def __init__(self, process: OrbitProcessModel, ahead: int = 100) -> None:
+        self.process = process
+        self.ahead = max(1, int(ahead))
+        self._d: dict[tuple[int, int, int], tuple[FloatArray, FloatArray, FloatArray]] = {}
+
+    def get(self, t0_s: float, t1_s: float) -> tuple[int, float, FloatArray, FloatArray, FloatArray]:
+        nsub, h = rk4_substeps(t0_s, t1_s, self.process.step_s)
+        key = (EnvironmentCache.key(t0_s), EnvironmentCache.key(t1_s), nsub)
+        hit = self._d.get(key)
+        if hit is None:
+            self._fill(t0_s, t1_s, nsub, h)
+            hit = self._d[key]
+        return nsub, h, hit[0], hit[1], hit[2]
+
+    def _fill(self, t0: float, t1: float, nsub: int, h: float) -> None:
+        span = t1 - t0
+        K = 2 * nsub + 1
+        ahead = max(1, min(self.ahead, STAGE_TIMES_AHEAD // K))
+        j = np.arange(ahead, dtype=np.float64)
+        t0s = t0 + span * j
+        t0s[0] = t0
+        t1s = t0s + span
+        t1s[0] = t1
+        stages = t0s[:, None] + (0.5 * h) * np.arange(K, dtype=np.float64)[None, :]
+        stages[:, -1] = t1s
+        se = self.process.env_cache.lookup(stages.reshape(-1), fresh=False)
+        ms = se.m_j2000_to_itrf.reshape(ahead, K, 3, 3)
+        suns = se.sun_j2000_m.reshape(ahead, K, 3)
+        moons = se.moon_j2000_m.reshape(ahead, K, 3)
+        for i, (a, b) in enumerate(zip(t0s.tolist(), t1s.tolist(), strict=True)):
+            self._d[(EnvironmentCache.key(a), EnvironmentCache.key(b), nsub)] = (
+                np.ascontiguousarray(ms[i]), np.ascontiguousarray(suns[i]), np.ascontiguousarray(moons[i]))
+        d = self._d
+        while len(d) > 4 * self.ahead:  # the oldest first (insertion order)
+            del d[next(iter(d))]
+
+
+class CompiledProcess:
+    """What the compiled predictions read from an :class:`OrbitProcessModel`, gathered once.
+
+    ``layout`` is the kernels' process layout tuple (:mod:`hil.estimation.compiled_ukf`); ``rsw``,
+    ``rsw_var`` (3,) m²/s⁴ the RSW acceleration noise; ``sq_base`` (q, q) the square root of the diagonal
+    :attr:`OrbitProcessModel.base_noise_cov`.
+    """
+
+    def __init__(self, proc: OrbitProcessModel) -> None:
+        lay = proc.layout
+        self.proc = proc
+        self.stages = StageArrays(proc)
+        self.layout = (proc.n_dynamic, lay.has_bstar, lay.bias_start, lay.n_bias,
+                       lay.w_bstar if lay.w_bstar is not None else 0, lay.w_bias_start, lay.external_start,
+                       lay.n_external, lay.w_external.start, lay.consider_start, lay.n_field)
+        self.n_ext = lay.n_external
+        self.rsw = proc.sigma_acc_rsw_m_s2 is not None
+        self.rsw_var = (np.square(np.array(proc.sigma_acc_rsw_m_s2, dtype=np.float64)) if self.rsw
+                        else np.zeros(3))
+        self.sq_base = np.diag(np.sqrt(np.diagonal(proc.base_noise_cov)))
+
+    def kernel_args(self, t0_s: float, t1_s: float) -> tuple[Any, ...]:
+        """``(layout, φ, γ, nsub, h, ms, suns, moons, grav, hp, fp, ip)`` of the prediction t₀ → t₁ (s):
+        the arguments the prediction kernels take after their state and noise."""
+        nsub, h, ms, suns, moons = self.stages.get(t0_s, t1_s)
+        phi, gam = self.proc.external_transition(t0_s, t1_s) if self.n_ext else (0.0, 0.0)
+        return (self.layout, phi, gam, nsub, h, ms, suns, moons, *self.proc.force_args)
