@@ -173,4 +173,4 @@ def test_missing_axis_is_a_config_error() -> None:
     b = _bundle()
     with pytest.raises(ConfigError) as e:
         ScalarFieldModel(b.igrf, b.env_cache, b.layout, 30.0)  # type: ignore[attr-defined]
-    assert e.value.key == "filter.estimate_external_field"
+    assert e.value.key == "filter.external_field.estimate"

@@ -302,17 +302,17 @@ class FieldMeasurementModel:
         if layout.n_external:
             if external_axis_itrf is None:
                 raise ConfigError("the ring-current state needs the dipole axis (external_axis_itrf)",
-                                  key="filter.estimate_external_field")
+                                  key="filter.external_field.estimate")
             ax = np.asarray(external_axis_itrf, dtype=np.float64).reshape(3)
             self._ext_axis = ax / float(np.linalg.norm(ax))
             if not (0.0 <= self._ext_q <= 2.0):
                 raise ConfigError(f"induction ratio must be in [0, 2], got {external_induction!r}",
-                                  key="filter.external_field_induction")
+                                  key="filter.external_field.induction")
         self._rot: tuple[FloatArray, FloatArray] | None = None
         if layout.n_rotation:
             if rotation_coefficients is None:
                 raise ConfigError("measurement model: the layout has a field rotation state but no "
-                                  "rotation_coefficients", key="filter.field_rotation")
+                                  "rotation_coefficients", key="filter.field_error.rotation")
             self._rot = (np.ascontiguousarray(rotation_coefficients[0], dtype=np.float64),
                          np.ascontiguousarray(rotation_coefficients[1], dtype=np.float64))
         self._corrections = bool(self._consider_degree or self._rot is not None)

@@ -306,7 +306,7 @@ def _checked_noise(sigma_acc_m_s2: float, sigma_bstar_rate: float, sigma_bias_nT
                           f"{sigma_acc_rsw_m_s2!r}", key="filter.process_noise_acc_rsw_m_s2")
     if not (external_tau_s > 0.0 and math.isfinite(external_tau_s)):
         raise ConfigError(f"external_tau_s must be positive and finite, got {external_tau_s!r}",
-                          key="filter.external_field_tau_h")
+                          key="filter.external_field.tau_h")
     return rsw
 
 
