@@ -150,16 +150,24 @@ def test_a_peer_appearing_and_disappearing_does_not_disturb(reference: dict[str,
     states_equal(reference["states"], offline)  # estimates unaffected, bit for bit
 
 
-def test_sigterm_mid_run_leaves_a_finished_mcap_and_rrd(rec: Path, tmp_path: Path, procs: Procs) -> None:
-    from mcap.reader import make_reader
-
+def _serve_until_snapshots(rec: Path, tmp_path: Path, procs: Procs, mcap: Path,
+                           intervals: int) -> tuple[Bus, Any, Any]:
+    """A service with snapshots and zenoh on (nobody connected), a slow player feeding it; returns
+    once the MCAP holds a snapshot after ``intervals`` snapshot intervals, mid-run."""
     bus = Bus.private()
-    mcap = tmp_path / "run.mcap"
-    # zenoh on, nobody connected: no peer present
     serve = start_serve(procs, "serve", serve_cmd(rec, bus, tmp_path, mcap, "--snapshot-every",
                                                   str(SNAP_EVERY), zenoh=f"tcp/127.0.0.1:{free_port()}"))
     player = procs.start("play", play_cmd(rec / "frames.log", bus, SLOW), env=bus.player_env())
-    wait_for(lambda: _snapshot_after(mcap, 2 * SNAP_EVERY), 30.0, "two snapshot intervals", poll_s=0.1)
+    wait_for(lambda: _snapshot_after(mcap, intervals * SNAP_EVERY), 30.0, f"{intervals} snapshot intervals",
+             poll_s=0.1)
+    return bus, serve, player
+
+
+def test_sigterm_mid_run_leaves_a_finished_mcap_and_rrd(rec: Path, tmp_path: Path, procs: Procs) -> None:
+    from mcap.reader import make_reader
+
+    mcap = tmp_path / "run.mcap"
+    bus, serve, player = _serve_until_snapshots(rec, tmp_path, procs, mcap, 2)
     serve.send_signal(signal.SIGTERM)
     assert player.poll() is None  # mid-run: the front end is still sending
     assert wait_exit(serve, 30.0) == 0, procs.text("serve")
@@ -184,12 +192,8 @@ def test_sigkill_then_resume_reaches_the_same_final_estimate(rec: Path, tmp_path
                                                              reference: dict[str, Any]) -> None:
     from mcap.reader import make_reader
 
-    bus = Bus.private()
     mcap = tmp_path / "run.mcap"
-    serve = start_serve(procs, "serve", serve_cmd(rec, bus, tmp_path, mcap, "--snapshot-every",
-                                                  str(SNAP_EVERY), zenoh=f"tcp/127.0.0.1:{free_port()}"))
-    player = procs.start("play", play_cmd(rec / "frames.log", bus, SLOW), env=bus.player_env())
-    wait_for(lambda: _snapshot_after(mcap, 3 * SNAP_EVERY), 30.0, "three snapshot intervals", poll_s=0.1)
+    bus, serve, player = _serve_until_snapshots(rec, tmp_path, procs, mcap, 3)
     serve.send_signal(signal.SIGKILL)
     assert wait_exit(serve, 10.0) == -signal.SIGKILL
     assert player.poll() is None  # killed mid-run
