@@ -22,6 +22,7 @@ from hil.geomag.model_error import (
     correlation_time_s,
     degree_error_table,
     equivalent_white_sigma_nT,
+    interpolation_shape,
     magnitude_sigma_nT,
     main_field_is_definitive,
     newest_main_field_epoch,
@@ -61,8 +62,15 @@ def test_definitive_and_provisional_generations() -> None:
     assert newest_main_field_epoch("IGRF8") == 2000.0 and not main_field_is_definitive("IGRF8")
     assert newest_main_field_epoch("IGRF9") == 2000.0 and main_field_is_definitive("IGRF9")
     t = degree_error_table()
-    # inside IGRF9's definitive span only the interpolation error is left
-    np.testing.assert_allclose(coefficient_sigma_nT("IGRF9", 1998.5), t["sigma_interp_nT"])
+    # inside IGRF9's definitive span only the interpolation error is left: ä s (5 − s)/2, whose RMS over
+    # the interval is the table's σ_interp; zero at the model epochs
+    np.testing.assert_allclose(coefficient_sigma_nT("IGRF9", 1998.5),
+                               t["sigma_interp_nT"] * 3.5 * 1.5 / (25.0 / math.sqrt(30.0)))
+    np.testing.assert_allclose(coefficient_sigma_nT("IGRF9", 1995.0), 0.0, atol=1e-12)
+    shape = np.array([interpolation_shape(1995.0 + s) for s in np.linspace(0.0, 5.0, 50001)])
+    assert math.sqrt(float(np.mean(shape**2))) == pytest.approx(1.0, rel=1e-3)
+    # just after a definitive epoch: the secular-variation error alone, σ_SV Δt
+    np.testing.assert_allclose(coefficient_sigma_nT("IGRF9", 2000.01), t["sigma_sv_nT_yr"] * 0.01, rtol=1e-9)
     # after the epoch the error grows with the secular-variation error
     s0, s2, s4 = (coefficient_sigma_nT("IGRF8", y) for y in (2000.0, 2002.0, 2004.0))
     assert np.all(s0[1:] <= s2[1:]) and np.all(s2[1:] <= s4[1:]) and s4[1] > 2.0 * s0[1]

@@ -21,9 +21,12 @@ moved on.  How far, per degree n, is measured here from the IGRF series itself (
   surveys) are left out.
 * **Inside the definitive span** (t ≤ T_g) the model interpolates 5-yearly definitive models
   linearly; its error is that of the interpolation.  For a coefficient with secular acceleration ä
-  the error over a 5-yr interval is ä s (5 − s) / 2, RMS ä · 25 / (2√30) yr²; ä is taken from the
-  second differences of IGRF14's DGRF models 1965–2020.  Before a *provisional* newest main field
-  its error enters with the interpolation weight of that epoch, w = 1 + (t − T_g)/5 yr.
+  the error at s years into a 5-yr interval is ä s (5 − s) / 2 (RMS over the interval
+  ä · 25 / (2√30) yr², ``sigma_interp_nT``): zero at the model epochs, largest mid-interval
+  (:func:`interpolation_shape`); ä is taken from the second differences of IGRF14's DGRF models
+  1965–2020.  Before a *provisional* newest main field its error enters with the interpolation
+  weight of that epoch, w = 1 + (t − T_g)/5 yr.  After T_g only σ_MF (provisional) and the secular
+  variation's σ_SV Δt are left.
 
 What a σ per coefficient means for the scalar measurement |B| at radius r: with independent
 coefficients of σ_n, the field of degree n has a mean square radial part (n+1)² σ_n² (a/r)^{2n+4} and a
@@ -49,7 +52,7 @@ from hil.errors import ConfigError
 from hil.physics.constants import IGRF_REFERENCE_RADIUS_M
 
 __all__ = ["POPULATION", "REFERENCE_GENERATION", "RELEASE_YEAR", "coefficient_sigma_nT", "correlation_time_s",
-           "degree_error_table", "equivalent_white_sigma_nT", "magnitude_sigma_nT",
+           "degree_error_table", "equivalent_white_sigma_nT", "interpolation_shape", "magnitude_sigma_nT",
            "magnitude_variance_by_degree_nT2", "main_field_is_definitive", "newest_main_field_epoch",
            "rotation_derivative", "rotation_sigma_rad"]
 
@@ -163,9 +166,17 @@ def coefficient_sigma_nT(model: str, decimal_year: float) -> FloatArray:
     mf = 0.0 if main_field_is_definitive(model) else 1.0
     if dt < 0.0:  # interpolating towards the newest main field, weight w of that epoch
         w = mf * max(0.0, 1.0 + dt / 5.0)
-        return np.sqrt(tab["sigma_interp_nT"] ** 2 + (w * tab["sigma_mf_nT"]) ** 2)
-    return np.sqrt((mf * tab["sigma_mf_nT"]) ** 2 + (tab["sigma_sv_nT_yr"] * dt) ** 2
-                   + tab["sigma_interp_nT"] ** 2 * (1.0 - mf))
+        return np.sqrt((interpolation_shape(decimal_year) * tab["sigma_interp_nT"]) ** 2
+                       + (w * tab["sigma_mf_nT"]) ** 2)
+    return np.sqrt((mf * tab["sigma_mf_nT"]) ** 2 + (tab["sigma_sv_nT_yr"] * dt) ** 2)
+
+
+def interpolation_shape(decimal_year: float) -> float:
+    """The linear interpolation's error at ``decimal_year`` over its RMS across the 5-yearly interval:
+    s (5 − s) / (25 / √30), s = years since the last model epoch (a multiple of 5).  Zero at the epochs,
+    where the definitive models are the field; √30/4 ≈ 1.37 mid-interval."""
+    s = float(decimal_year) - 5.0 * math.floor(float(decimal_year) / 5.0)
+    return s * (5.0 - s) * math.sqrt(30.0) / 25.0
 
 
 def magnitude_variance_by_degree_nT2(sigma_by_degree_nT: FloatArray, radius_m: float,
