@@ -50,9 +50,10 @@ def warm_up(scenario: Any) -> float:
     """Compile (or load from numba's cache) the filter's kernels before the service says ready.
 
     Builds a throw-away filter of ``scenario`` (:func:`~hil.estimation.setup.build_filter`; the
-    service's own filter stays untouched, so its results do not depend on the warm-up) and runs two
-    predict/update steps with a made-up measurement (|B| = 30,000 nT, identity attitude).  Returns
-    the wall time [s]: about 0.05 s with a warm numba cache.
+    service's own filter stays untouched, so its results do not depend on the warm-up) and runs an
+    update at its epoch (as the first sample does: no prediction before it), then two predict/update
+    steps, with a made-up measurement (|B| = 30,000 nT, identity attitude).  Returns the wall time [s]:
+    about 0.05 s with a warm numba cache.
     """
     import numpy as np
 
@@ -64,9 +65,10 @@ def warm_up(scenario: Any) -> float:
     m = int(getattr(b.measurement, "m", 1))
     q = np.array([1.0, 0.0, 0.0, 0.0])
     dt = float(scenario.sample_interval_s)
-    for k in (1, 2):
+    for k in (0, 1, 2):
         try:
-            f.predict(k * dt)
+            if k:
+                f.predict(k * dt)
             f.update(np.full(m, 30_000.0 / math.sqrt(m)), k * dt, model=b.measurement.for_sample(q))
         except EstimationError:  # the made-up numbers may upset the filter: compiling was the point
             break
