@@ -49,6 +49,7 @@ or ``"reference"``).
 
 from __future__ import annotations
 
+import abc
 from typing import Any
 
 import numpy as np
@@ -129,15 +130,15 @@ class _CompiledSteps(GatedFilter):
 
     def predict(self, t1_s: float) -> PredictRecord | None:
         cp = self._cp
-        if cp is None:
-            return super().predict(t1_s)
+        if cp is None:  # super(): the reference filter's predict, next in the MRO after this mixin
+            return super().predict(t1_s)  # type: ignore[safe-super]
         if self._check_predict_time(t1_s) == 0.0:
             return None
         return self._predict_compiled(cp, self._t, float(t1_s))
 
+    @abc.abstractmethod
     def _predict_compiled(self, cp: CompiledProcess, t0: float, t1: float) -> PredictRecord | None:
         """The prediction ``t0 → t1`` (s) by the kernels (the filter's class implements it)."""
-        raise NotImplementedError  # pragma: no cover
 
     def _kernel_posterior(self, ok: bool, x1: FloatArray, P1: FloatArray, chol: FloatArray
                           ) -> tuple[FloatArray, FloatArray, FloatArray, RepairRecord | None]:

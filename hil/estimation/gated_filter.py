@@ -9,6 +9,7 @@ predictions for the smoothers.  :class:`~hil.estimation.ukf.UnscentedKalmanFilte
 
 from __future__ import annotations
 
+import abc
 import math
 from collections.abc import Callable
 from typing import Any
@@ -46,7 +47,7 @@ def _at_least(name: str, value: float, lo: float) -> float:
     return v
 
 
-class GatedFilter:
+class GatedFilter(abc.ABC):
     """Shared machinery of the UKF and the EKF: state, counters, gate, underweighting, history.
 
     Subclasses implement ``predict`` and ``_measurement_moments`` and ``_posterior_cov``.
@@ -103,7 +104,7 @@ class GatedFilter:
         self._on_new_state()
         return rep
 
-    def _on_new_state(self) -> None:
+    def _on_new_state(self) -> None:  # noqa: B027 - an optional hook, a no-op unless overridden
         """Hook: invalidate anything derived from the previous state."""
 
     @property
@@ -191,8 +192,9 @@ class GatedFilter:
         self._chol = chol
         return rec
 
-    def predict(self, t1_s: float) -> PredictRecord | None:  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abc.abstractmethod
+    def predict(self, t1_s: float) -> PredictRecord | None:
+        """Propagate the state to ``t1_s`` (s since the epoch); None when it is already there."""
 
     def step(self, y: ArrayLike, t_s: float, model: Any = None, R: ArrayLike | None = None) -> UpdateResult:
         """``predict(t_s)`` then ``update(y, t_s, model, R)``."""
@@ -217,13 +219,16 @@ class GatedFilter:
         y_pred, Pyy, Pxy, H, label = self._measurement_moments(mdl, float(t_s), m)
         return self._finish_update(yv, y_pred, Pyy, Pxy, Rm, H, label)
 
+    @abc.abstractmethod
     def _measurement_moments(self, model: Any, t_s: float, m: int
                              ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray | None, str]:
-        raise NotImplementedError  # pragma: no cover
+        """Predicted measurement, its covariance, the state–measurement cross-covariance, the
+        Jacobian (None for the UKF) and a label of how they were computed."""
 
+    @abc.abstractmethod
     def _posterior_cov(self, K: FloatArray, S: FloatArray, Pxy: FloatArray, Pyy: FloatArray,
                        H: FloatArray | None) -> FloatArray:
-        raise NotImplementedError  # pragma: no cover
+        """The posterior covariance for gain ``K``."""
 
     def _posterior(self, K: FloatArray, S: FloatArray, Pxy: FloatArray, Pyy: FloatArray, H: FloatArray | None,
                    nu: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, RepairRecord | None]:

@@ -27,6 +27,7 @@ is a :class:`hil.errors.ConfigError` whose ``key`` is that dotted key.
 
 from __future__ import annotations
 
+import abc
 import dataclasses
 import datetime as _dt
 import functools
@@ -151,7 +152,7 @@ def check_integer(value: Any, key: str, *, lo: int, hi: int) -> int:
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
-class Key:
+class Key(abc.ABC):
     """What a key is besides its type and default: its doc, unit and place in the file.
 
     ``doc``: one line for the reference; ``unit``: of the value (empty: none); ``derived``: a ``None``
@@ -166,13 +167,13 @@ class Key:
     sub: str = ""
     toml: str = ""
 
+    @abc.abstractmethod
     def check(self, value: Any, key: str) -> Any:
         """The normalised value, or :class:`ConfigError` naming ``key``."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def allowed(self) -> str:
         """What the key accepts, for the reference page."""
-        raise NotImplementedError
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
