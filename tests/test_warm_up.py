@@ -1,7 +1,8 @@
 """``hil serve``'s warm-up compiles every kernel the first samples need.
 
 A kernel first compiled on a live sample stalls the service for seconds (minutes in an emulated VM)
-while frames wait in the socket; the warm-up must leave nothing to compile.  Checked without timing:
+while frames wait in the socket (a cold ``hil demo`` lost frames so); the warm-up must leave
+nothing to compile.  Checked without timing:
 numba records each type signature a dispatcher compiled (or loaded from its cache), so after the
 warm-up the first samples of a real recording must add none.
 """
@@ -38,7 +39,7 @@ def signatures():
                 out[f"{m.__name__}.{name}"] = len(obj.signatures)
     return out
 
-rec, filt = sys.argv[1], sys.argv[2]
+rec, filt, n_samples = sys.argv[1], sys.argv[2], int(sys.argv[3])
 sc = load_scenario(rec + "/scenario.toml")
 if filt == "ekf":
     import dataclasses
@@ -46,7 +47,7 @@ if filt == "ekf":
 warm_up(sc)
 before = signatures()
 pipe = Pipeline(build_filter(sc), sc, [], rx_is_mission_time=True)
-for frame in itertools.islice(iter_frames(rec + "/frames.log"), 5 * 20):
+for frame in itertools.islice(iter_frames(rec + "/frames.log"), 5 * n_samples):
     pipe.on_frame(*frame)
 after = signatures()
 print(json.dumps({"compiled_after_warm_up": {k: after[k] - before.get(k, 0) for k in after
@@ -56,12 +57,15 @@ print(json.dumps({"compiled_after_warm_up": {k: after[k] - before.get(k, 0) for 
 
 
 @pytest.mark.parametrize("filt", ["ukf", "ekf"])
-def test_the_first_samples_compile_nothing_after_the_warm_up(filt: str) -> None:
+@pytest.mark.parametrize("n_samples", [20, pytest.param(14401, marks=pytest.mark.slow)])
+def test_the_first_samples_compile_nothing_after_the_warm_up(filt: str, n_samples: int) -> None:
+    """20 samples: the first updates; the whole recording (14,401 samples): the acquisition's batch
+    fit, the hand-over and tracking too."""
     rec = REPO / "recordings" / "magsat-1980-02-02"
-    p = subprocess.run([sys.executable, "-c", PROBE, str(rec), filt], capture_output=True, text=True,
-                       timeout=900, cwd=REPO)
+    p = subprocess.run([sys.executable, "-c", PROBE, str(rec), filt, str(n_samples)], capture_output=True,
+                       text=True, timeout=900, cwd=REPO)
     assert p.returncode == 0, p.stderr
     res = json.loads(p.stdout.strip().splitlines()[-1])
     assert res["n_kernels"] > 10  # the probe sees the kernels
-    assert res["samples"] == 20
+    assert res["samples"] == n_samples
     assert res["compiled_after_warm_up"] == {}

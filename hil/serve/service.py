@@ -72,7 +72,29 @@ def warm_up(scenario: Any) -> float:
             f.update(np.full(m, 30_000.0 / math.sqrt(m)), k * dt, model=b.measurement.for_sample(q))
         except EstimationError:  # the made-up numbers may upset the filter: compiling was the point
             break
+    _warm_up_acquisition(b, np.full(m, 30_000.0 / math.sqrt(m)), q, dt)
     return time.perf_counter() - t0
+
+
+def _warm_up_acquisition(b: Any, y: Any, q: Any, dt: float) -> None:
+    """The kernels of the acquisition's batch fit (:func:`hil.estimation.batch.batch_fit`: the
+    batch propagation and measurement predictions) and of its hand-over (a state set from the fit,
+    then predicted), on three made-up samples."""
+    import numpy as np
+
+    from hil.estimation.batch import BatchSample, batch_fit
+    from hil.estimation.ukf import FilterState
+
+    f = b.filter
+    model = b.measurement.for_sample(q)
+    r2 = float(model.measurement_noise_cov(dt)[0, 0])
+    samples = [BatchSample(k * dt, y, model, r2) for k in (1, 2, 3)]
+    try:
+        sol = batch_fit(b.process, b.layout, samples, 0.0, np.asarray(b.x0), np.asarray(b.P0), max_iter=1)
+        f.set_state(FilterState(0.0, sol.x0, np.array(sol.P0, dtype=np.float64)))
+        f.predict(dt)
+    except (EstimationError, np.linalg.LinAlgError, ValueError):
+        pass
 
 
 def enlarge_rx_buffer(bus: Any, n_bytes: int = RX_BUFFER_BYTES) -> int | None:
