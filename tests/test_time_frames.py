@@ -163,6 +163,35 @@ def test_matrices_orthonormal_and_vectorised_equals_looped(ts: Timescale) -> Non
     assert g.shape == (4,) and np.all((g >= 0) & (g < 2 * np.pi))
 
 
+@pytest.mark.parametrize("eop_kind", ["paper", "iers"])
+def test_interpolated_orientation_is_the_exact_one_to_rounding(eop_kind: str, ts: Timescale) -> None:
+    """N P and the equation of the equinoxes between hourly nodes: the 4-point interpolant's truncation
+    error is ~1e-16 rad (the 13.7 d nutation term: (3/128) h⁴ ω⁴ A), so over 1980–2030 what is left is the
+    rounding of the matrix elements, ≲ 1e-14 rad (0.1 µm at 7000 km); any error in the node grid or the
+    weights would show at the 1e-9–1e-6 rad scale of one hour of precession–nutation."""
+    scale = Timescale(PAPER_EOP_2000) if eop_kind == "paper" else ts
+    rng = np.random.default_rng(7)
+    start = scale.utc(1980, 1, 6)
+    t = start.plus_seconds(np.sort(rng.uniform(0.0, 50 * 365.25 * 86400.0, 4000)))
+    if eop_kind == "iers":  # the IERS table ends in the 2020s
+        t = start.plus_seconds(np.sort(rng.uniform(0.0, 40 * 365.25 * 86400.0, 4000)))
+    np_i, gast_i = F.interpolated_orientation(t)
+    assert np_i.shape == (4000, 3, 3) and gast_i.shape == (4000,)
+    assert np.abs(np_i - F.precession_nutation_matrix(t)).max() < 3e-14
+    dg = np.angle(np.exp(1j * (gast_i - F.gast_rad(t))))
+    assert np.abs(dg).max() < 3e-14
+    assert np.all((gast_i >= 0) & (gast_i < 2 * np.pi))
+    m_i = F.j2000_to_itrf_matrix(t, interpolated=True)
+    assert np.abs(m_i - F.j2000_to_itrf_matrix(t)).max() < 5e-14
+    # on the nodes themselves the interpolant is the exact value; a scalar epoch works too
+    node = scale.tt_jd(2451545.0, 3600.0 * 87654.0 / 86400.0)
+    np.testing.assert_allclose(F.interpolated_orientation(node)[0], F.precession_nutation_matrix(node),
+                               rtol=0, atol=1e-15)
+    assert F.interpolated_orientation(node)[1].shape == ()
+    # the value at a time does not depend on the other times asked with it
+    np.testing.assert_array_equal(F.interpolated_orientation(t[:7])[0], np_i[:7])
+
+
 def test_rotate_shapes(ts: Timescale) -> None:
     t = ts.utc(2000, 1, 1).plus_seconds(np.arange(5) * 60.0)
     m = F.j2000_to_itrf_matrix(t)

@@ -196,8 +196,9 @@ class EnvironmentCache:
         # Evaluate at the key's own time (not the first caller's float): the geometry then depends on
         # the time alone, never on the history of requests, so a resumed run is bit-identical.
         tt = np.array(ks, dtype=np.float64) / _KEY_PER_S
-        st = self.env.at(tt)
-        dy = np.asarray(self.env.epoch.plus_seconds(tt).decimal_year_utc, dtype=np.float64).reshape(-1)
+        time = self.env.epoch.plus_seconds(tt)
+        st = self.env.at_time(tt, time)
+        dy = np.asarray(time.decimal_year_utc, dtype=np.float64).reshape(-1)
         cid = self._next_id
         self._next_id += 1
         m = np.ascontiguousarray(np.asarray(st.m_j2000_to_itrf).reshape(-1, 3, 3))

@@ -271,7 +271,7 @@ def build_filter(scenario: Scenario, *, field_nmax: int | None = None,
     sc = scenario.spacecraft
     ts = filter_timescale(f.eop, scenario.epoch_utc)
     epoch = ts.from_iso(scenario.epoch_utc)
-    env = Environment(epoch, third_body="analytic")
+    env = Environment(epoch, third_body="analytic", orientation="interpolated")
     cache = EnvironmentCache(env)
     force = paper_case(f.dynamics, cd=sc.cd, area_to_mass_m2_kg=sc.area_to_mass_m2_kg, cr=sc.cr,
                        case_a_bstar_error=f.case_a_bstar_error, degree=f.resolved_gravity_degree,

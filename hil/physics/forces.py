@@ -60,6 +60,7 @@ __all__ = [
 FloatArray = NDArray[np.float64]
 DragKind = Literal["none", "harris_priester", "nrlmsis"]
 ThirdBodyKind = Literal["none", "analytic", "de421"]
+OrientationKind = Literal["exact", "interpolated"]
 SrpKind = Literal["none", "constant", "cylindrical", "conical"]
 
 #: Gravity truncation (degree, order) of the paper's dynamic models (Table 1).
@@ -174,7 +175,10 @@ class EnvState:
 class Environment:
     """Earth orientation and Sun/Moon positions on a mission time axis (seconds since ``epoch``).
 
-    ``third_body`` picks the ephemeris: ``"analytic"`` (filter) or ``"de421"`` (truth).  The EOP
+    ``third_body`` picks the ephemeris: ``"analytic"`` (filter) or ``"de421"`` (truth);
+    ``orientation`` the J2000 → ITRF matrix: ``"exact"`` (truth) or ``"interpolated"`` (filter:
+    precession–nutation and the equation of the equinoxes interpolated between hourly nodes,
+    :func:`hil.physics.frames.interpolated_orientation`).  The EOP
     values are those of ``epoch``'s :class:`~hil.physics.time.Timescale` (the paper's constants for
     the filter, the IERS tables for the truth).  :meth:`at` is vectorised over times: the filter asks
     for all its RK4 stage times of a run in one call.
@@ -182,17 +186,25 @@ class Environment:
 
     epoch: Time
     third_body: ThirdBodyKind = "analytic"
+    orientation: OrientationKind = "exact"
     _de421: DE421Ephemeris | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
+        if self.orientation not in ("exact", "interpolated"):
+            raise ValueError(f"Environment: orientation must be 'exact' or 'interpolated', got {self.orientation!r}")
         if self.third_body == "de421" and self._de421 is None:
             self._de421 = DE421Ephemeris()
 
     def at(self, t_s: ArrayLike) -> EnvState:
         """Geometry at ``t_s`` seconds (SI, on TT) after the epoch; scalar or (T,) input."""
         t = np.asarray(t_s, dtype=np.float64)
-        time = self.epoch.plus_seconds(t)
-        m = j2000_to_itrf_matrix(time)
+        return self.at_time(t, self.epoch.plus_seconds(t))
+
+    def at_time(self, t_s: ArrayLike, time: Time) -> EnvState:
+        """:meth:`at` with the epochs ``time`` = ``epoch.plus_seconds(t_s)`` already built (a caller
+        that needs other scales of the same epochs then computes them once)."""
+        t = np.asarray(t_s, dtype=np.float64)
+        m = j2000_to_itrf_matrix(time, interpolated=self.orientation == "interpolated")
         if self.third_body == "de421":
             assert self._de421 is not None
             sun, moon = self._de421.sun_moon_j2000_m(time.tdb_jd)

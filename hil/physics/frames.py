@@ -18,6 +18,13 @@ The chain (M&G eq. 5.2-5.3, ERFA/SOFA routines)::
 * ``GAST`` = ``erfa.gst94(UT1)`` — GMST (IAU 1982) + equation of the equinoxes (IAU 1994);
 * ``W`` = ``erfa.pom00(xp, yp, s'=0)`` — polar motion (TIRS→ITRS), arcsec → rad.
 
+The slow parts, ``N P`` and the equation of the equinoxes, can instead be interpolated
+(:func:`interpolated_orientation`): evaluated exactly on a grid of TT every
+:data:`ORIENTATION_NODE_S` seconds from J2000 and interpolated by 4-point Lagrange, as Orekit
+interpolates its precession–nutation between cached nodes.  GMST and polar motion stay exact.
+The estimator's environment flies that form (its dynamics evaluate the frame at every RK4 stage
+time); the truth the exact one.
+
 Shapes: every ``time`` may be an array :class:`~hil.physics.time.Time` of shape ``S``; matrices
 come back as ``S + (3, 3)``, so thousands of epochs are one call (no Python loop over times).
 Vectors: ``(3,)`` or ``(..., 3)``; see :func:`rotate` for the broadcasting rule.
@@ -29,10 +36,12 @@ import erfa
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from hil.physics.constants import ARCSEC_RAD, OMEGA_EARTH_RAD_S, WGS84_A_M, WGS84_F
+from hil.physics.constants import ARCSEC_RAD, DAY_S, J2000_JD, OMEGA_EARTH_RAD_S, WGS84_A_M, WGS84_F
 from hil.physics.time import Time
 
 __all__ = [
+    "ORIENTATION_NODE_S",
+    "interpolated_orientation",
     "precession_nutation_matrix",
     "gast_rad",
     "earth_rotation_matrix",
@@ -127,12 +136,58 @@ def polar_motion_matrix(time: Time) -> FloatArray:
     return np.asarray(erfa.pom00(xp_as * ARCSEC_RAD, yp_as * ARCSEC_RAD, 0.0))
 
 
+#: Node spacing [s, TT] of :func:`interpolated_orientation`.  Its 4-point Lagrange interpolation
+#: departs from the exact ``N P`` and GAST by < 2e-14 rad (0.1 µm at 7000 km) over 1980–2030: the
+#: shortest nutation terms of size (13.7 d, 0.23″) give a truncation error ~(3/128) h⁴ ω⁴ A ≈ 1e-16 rad,
+#: and the rest is the rounding of the matrices' elements (tests/test_frames.py).
+ORIENTATION_NODE_S = 3600.0
+
+
+def _lagrange4(u: FloatArray) -> FloatArray:
+    """Weights (K, 4) of the nodes at −1, 0, 1, 2 for the fractions ``u`` (K,) in [0, 1)."""
+    return np.stack([-u * (u - 1.0) * (u - 2.0) / 6.0, (u + 1.0) * (u - 1.0) * (u - 2.0) / 2.0,
+                     -(u + 1.0) * u * (u - 2.0) / 2.0, (u + 1.0) * u * (u - 1.0) / 6.0], axis=-1)
+
+
+def interpolated_orientation(time: Time, node_s: float = ORIENTATION_NODE_S) -> tuple[FloatArray, FloatArray]:
+    """``(N P, GAST)``, ``shape + (3, 3)`` and ``shape`` rad in [0, 2π), with N P and the equation
+    of the equinoxes interpolated (module docstring).
+
+    The nodes are the TT epochs J2000 + k·``node_s``; at each, ``erfa.pnm80(TT)`` and
+    ``erfa.eqeq94(UT1)`` (the argument ``erfa.gst94`` gives it).  A time between nodes k and k + 1
+    takes the 4-point Lagrange interpolant of nodes k − 1 … k + 2 elementwise; GAST is then
+    ``erfa.gmst82(UT1)`` plus the interpolated equation, so only the slow terms are interpolated.
+    The nodes depend on the time alone, never on which times were asked before.
+    """
+    shape = time.shape
+    s = np.asarray(time.tt_seconds_since_j2000, dtype=np.float64).reshape(-1)
+    k0 = np.floor(s / node_s)
+    ks = k0[:, None] + np.arange(-1.0, 3.0)[None, :]
+    nodes_k, inv = np.unique(ks, return_inverse=True)
+    nodes = time.ts.tt_jd(J2000_JD, nodes_k * (node_s / DAY_S))
+    np_nodes = np.asarray(erfa.pnm80(*nodes.tt_jd_parts)).reshape(-1, 3, 3)
+    ee_nodes = np.asarray(erfa.eqeq94(*nodes.ut1_jd_parts), dtype=np.float64).reshape(-1)
+    w = _lagrange4(s / node_s - k0)
+    idx = inv.reshape(ks.shape)
+    np_ = np.einsum("kj,kjab->kab", w, np_nodes[idx])
+    ee = np.einsum("kj,kj->k", w, ee_nodes[idx])
+    u1, u2 = time.ut1_jd_parts
+    gast = np.asarray(erfa.anp(np.asarray(erfa.gmst82(u1, u2)).reshape(-1) + ee))
+    return np_.reshape(shape + (3, 3)), gast.reshape(shape)
+
+
 def _matrices(time: Time) -> tuple[FloatArray, FloatArray, FloatArray]:
     return polar_motion_matrix(time), earth_rotation_matrix(time), precession_nutation_matrix(time)
 
 
-def j2000_to_itrf_matrix(time: Time) -> FloatArray:
-    """U = W · R3(GAST) · N · P: J2000 → ITRF, ``shape + (3,3)``; ``r_itrf = U r_j2000``."""
+def j2000_to_itrf_matrix(time: Time, *, interpolated: bool = False) -> FloatArray:
+    """U = W · R3(GAST) · N · P: J2000 → ITRF, ``shape + (3,3)``; ``r_itrf = U r_j2000``.
+
+    ``interpolated``: N P and the equation of the equinoxes from :func:`interpolated_orientation`.
+    """
+    if interpolated:
+        np_, gast = interpolated_orientation(time)
+        return np.asarray(polar_motion_matrix(time) @ _rotation_z(gast) @ np_)
     w, r3, np_ = _matrices(time)
     return np.asarray(w @ r3 @ np_)
 
