@@ -54,6 +54,14 @@ What is measured (all on the shipped recording ``recordings/magsat-1980-02-02``,
   the whole recording (48 h at 12 s, 14,401 samples), measured after a warm-up call on a 0.5 h arc of
   the same recording (``estimate_warmup_s``: numba cache loading, imports — compile time apart).
   Beside it ``estimate_48h_12s_pipeline_s``: the same without outputs and truth.
+* **Campaign throughput** (``campaign_runs_per_min``, ``campaign_serial_runs_per_min``,
+  ``campaign_speedup``): the jobs of ``hil sweep`` (:func:`hil.sweep.run_one`: ``firmware-sim
+  generate``, the pipeline, the information bound) on the first draws of seed 1, paper regime, 6 h
+  arcs, two per usable core, through :func:`hil.campaign.run_campaign` on a dask ``LocalCluster`` of
+  one worker per usable core: jobs / wall time from the call to the last result, so the cluster's
+  start and the workers' kernel loading count.  The peer: the same jobs with ``jobs = 1``, one after
+  the other in the bench process (kernels already loaded).  ``campaign_results_match``: both gave
+  the same numbers (:mod:`hil.bench.campaign`).
 * **Service** (``service_frames_per_s``, ``service_frames_lost``, ``latency_p50_ms``,
   ``latency_p99_ms``): ``hil serve`` as its own process on udp_multicast with a private multicast
   group and port (a ``--can-config`` INI), zenoh on a private loopback port, MCAP and RRD written.
@@ -81,7 +89,7 @@ What is measured (all on the shipped recording ``recordings/magsat-1980-02-02``,
 ``--quick`` (for ``tests/test_bench_smoke.py``): fewer samples and one pass (8 for FilterPy with
 the numpy models), a 2 h arc for
 ``hil estimate`` (``estimate_48h_12s_s`` then *extrapolated* ×14,400/N and flagged in ``notes``), one
-short service step used for both throughput and latency.  ``--json`` prints one object with at least
+short service step used for both throughput and latency, one campaign job per core over 1 h arcs.  ``--json`` prints one object with at least
 :data:`~hil.bench.figures.BENCH_KEYS` plus ``machine``, ``date_utc``, ``command`` and per-part
 details.  ``--page PATH`` writes the page docs/reference/benchmarks.md from the figures
 (:func:`~hil.bench.report.render_page`: the targets of :data:`~hil.bench.figures.TARGETS` with
@@ -91,7 +99,8 @@ recorded ``--json`` output.  Timings are never asserted by tests.
 
 The modules: :mod:`hil.bench.figures` (keys, targets, machine), :mod:`hil.bench.filters` (filter
 cost per update and the FilterPy peer), :mod:`hil.bench.offline` (``hil estimate`` timed),
-:mod:`hil.bench.service` (``hil serve`` throughput and latency), :mod:`hil.bench.report` (table
+:mod:`hil.bench.service` (``hil serve`` throughput and latency), :mod:`hil.bench.campaign` (runs
+per minute on a local cluster and serially), :mod:`hil.bench.report` (table
 and page), :mod:`hil.bench.cli` (the run and the command line).
 """
 

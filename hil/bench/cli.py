@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from hil.bench.figures import BENCH_KEYS, TARGETS, default_recording, machine_info, met
+from hil.bench.campaign import campaign_throughput
 from hil.bench.filters import filter_costs
 from hil.bench.offline import estimate_timing
 from hil.bench.report import format_table, write_page
@@ -55,6 +56,11 @@ def run_bench(rec_dir: str | Path | None = None, *, quick: bool = False, service
         if quick:
             notes.append(f"--quick: estimate_48h_12s_s extrapolated from {result['estimate_samples']} "
                          "samples")
+        say("campaign throughput (sweep runs on a local dask cluster and one after the other) ...")
+        camp = campaign_throughput(work / "campaign", quick=quick)
+        result.update(camp)
+        if "campaign_error" in camp:
+            notes.append(f"campaign: {camp['campaign_error']}")
         if service:
             say("service throughput and latency (hil serve) ...")
             (work / "service").mkdir(exist_ok=True)

@@ -177,7 +177,24 @@ def _peers_section(r: dict[str, Any]) -> list[str]:
     dim = r.get("ukf_default_state_dim")
     if dim is not None:
         lines += ["", f"The default UKF carries L = {dim} states."]
-    return lines + [""] + _service_section(r)
+    return lines + [""] + _campaign_section(r) + _service_section(r)
+
+
+def _campaign_section(r: dict[str, Any]) -> list[str]:
+    if _number(r.get("campaign_runs_per_min")) is None and _number(r.get("campaign_serial_runs_per_min")) is None:
+        return []
+    speedup = _number(r.get("campaign_speedup"))
+    match = r.get("campaign_results_match")
+    return ["### Campaign throughput", "",
+            f"`hil sweep` runs (paper regime, {_measured(r.get('campaign_arc_h'), ' h', 0)} arcs, "
+            f"{r.get('campaign_jobs', '?')} jobs) through a dask `LocalCluster` of "
+            f"{r.get('campaign_workers', '?')} workers, from the call to the last result (cluster start "
+            "included), beside the same jobs one after the other in the bench process.", "",
+            "| local cluster | one after the other | cluster / serial | same results |", "|---|---|---|---|",
+            f"| {_measured(r.get('campaign_runs_per_min'), ' runs/min', 1)} | "
+            f"{_measured(r.get('campaign_serial_runs_per_min'), ' runs/min', 1)} | "
+            f"{'not measured' if speedup is None else f'{speedup:.2f}×'} | "
+            f"{'not measured' if match is None else 'yes' if match else 'NO'} |", ""]
 
 
 def _service_section(r: dict[str, Any]) -> list[str]:
@@ -237,6 +254,9 @@ _KEYS_MEASURED: tuple[tuple[str, str], ...] = (
     ("`service_frames_per_s`, `service_frames_lost`",
      "`hil serve` over udp_multicast → zenoh + MCAP + RRD, end to end, and the frames it lost"),
     ("`latency_p50_ms`, `latency_p99_ms`", "CAN frame → zenoh state, paced at 250 frames/s"),
+    ("`campaign_runs_per_min`, `campaign_serial_runs_per_min`, `campaign_speedup`",
+     "`hil sweep` runs per minute through a local dask cluster (one worker per usable core, its start "
+     "included), the same runs one after the other in the bench process, and their ratio"),
 )
 
 #: The fixed text of the page, after the run's figures: what each figure and peer is.
