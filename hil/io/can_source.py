@@ -335,12 +335,18 @@ _ACTIVE_LOCK = threading.Lock()
 class _Reader:
     """The receive queue, filled on the event loop (by :func:`_drain` or :class:`_RxThread`'s batches):
     each item is ``(perf_counter_ns at arrival, can.Message)``, a bus error (raised from the iterator) or
-    the end marker.  Frames beyond ``max_backlog`` queued are dropped and counted."""
+    the end marker.  Frames beyond ``max_backlog`` queued are dropped and counted.
+
+    ``t_last_rx`` is the ``time.monotonic()`` [s] at which the latest frame was read from the bus
+    (None before the first), dropped frames included: set by :func:`_drain` as it reads the socket,
+    and by :class:`_RxThread` as frames leave ``bus.recv``, before the hand-over to the loop (a float
+    assignment, atomic under the GIL), so there it moves on while the event loop is busy."""
 
     def __init__(self, max_backlog: int = RX_BACKLOG_MAX) -> None:
         self.buffer: asyncio.Queue[Any] = asyncio.Queue()
         self.max_backlog = int(max_backlog)
         self.n_dropped = 0
+        self.t_last_rx: float | None = None
 
     def put_batch(self, items: list[tuple[int, can.Message]]) -> None:
         room = self.max_backlog - self.buffer.qsize()
@@ -368,13 +374,17 @@ def _drain(bus: can.BusABC, reader: _Reader) -> bool:
     descriptor is level-triggered, so more waiting means another call on the next pass).  False after
     a bus error, which is queued behind the frames read before it."""
     batch: list[tuple[int, can.Message]] = []
+    error: Exception | None = None
     try:
         _read_waiting(bus, batch)
     except Exception as exc:  # noqa: BLE001 - any bus failure goes to the consumer
-        reader.put_batch(batch)
-        reader.on_error(exc)
-        return False
+        error = exc
+    if batch:
+        reader.t_last_rx = time.monotonic()
     reader.put_batch(batch)
+    if error is not None:
+        reader.on_error(error)
+        return False
     return True
 
 
@@ -383,7 +393,9 @@ class _RxThread(threading.Thread):
 
     Each frame is stamped with ``perf_counter_ns`` as it leaves ``bus.recv``; what is already waiting
     is read without blocking (up to :data:`_RX_BATCH`) and handed over as one batch, so a burst costs
-    one ``call_soon_threadsafe``.  A bus error is handed over and ends the thread.
+    one ``call_soon_threadsafe``.  The reader's ``t_last_rx`` is set here, before the hand-over, so a
+    busy loop that has not run the hand-over yet still sees that the bus is not quiet.  A bus error is
+    handed over and ends the thread.
     """
 
     def __init__(self, bus: can.BusABC, loop: asyncio.AbstractEventLoop, reader: _Reader) -> None:
@@ -392,18 +404,20 @@ class _RxThread(threading.Thread):
         self.stopping = threading.Event()
 
     def run(self) -> None:
-        bus, clock = self.bus, time.perf_counter_ns
+        bus, clock, reader = self.bus, time.perf_counter_ns, self.reader
         while not self.stopping.is_set():
             try:
                 msg = bus.recv(NOTIFIER_TIMEOUT_S)
                 if msg is None:
                     continue
+                reader.t_last_rx = time.monotonic()
                 batch = [(clock(), msg)]
                 _read_waiting(bus, batch)
             except Exception as exc:  # noqa: BLE001 - any bus failure goes to the consumer
                 if not self.stopping.is_set():
                     self._hand(self.reader.on_error, exc)
                 return
+            reader.t_last_rx = time.monotonic()
             self._hand(self.reader.put_batch, batch)
 
     def _hand(self, fn: Any, arg: Any) -> None:
@@ -440,6 +454,8 @@ class CanSource:
     :attr:`n_dropped` (frames the full queue dropped), :attr:`wait_max_s` (longest a frame waited in the
     queue, from leaving ``bus.recv`` to the consumer; the ``t_mono_ns`` of each :class:`RxFrame` is the
     moment the consumer took it, so the pipeline's latency is its own work, as with a loop-driven read).
+    :attr:`backlog` (frames queued now) and :attr:`t_last_rx_monotonic` (when the bus last delivered a
+    frame) tell a quiet bus from a busy consumer.
     """
 
     def __init__(self, bus: can.BusABC | CanBusConfig, *, own_bus: bool | None = None,
@@ -521,6 +537,14 @@ class CanSource:
     def n_dropped(self) -> int:
         """Frames dropped because the receive queue held ``max_backlog`` frames already."""
         return 0 if self._reader is None else self._reader.n_dropped
+
+    @property
+    def t_last_rx_monotonic(self) -> float | None:
+        """``time.monotonic()`` [s] when the latest frame was read from the bus (queued or dropped),
+        None before the first.  It is the bus's activity, not the consumer's: it moves on while the
+        consumer is busy (the receive thread sets it; a bus with a descriptor is read by the loop,
+        so there it moves on as soon as the loop next comes round)."""
+        return None if self._reader is None else self._reader.t_last_rx
 
     async def recv(self, timeout_s: float | None = None) -> RxFrame | None:
         """The next frame, or None after ``timeout_s`` without one; raises StopAsyncIteration once closed."""

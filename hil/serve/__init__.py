@@ -53,8 +53,14 @@ down every sample is processed again (tests/test_serve_overload.py).
 Stopping: SIGINT or SIGTERM (asyncio signal handlers) → the frames already queued are processed →
 a last snapshot → :meth:`Pipeline.close` (an open sample becomes ``incomplete_sample``, a final
 ``/health`` record, the MCAP summary written, the ``.rrd`` flushed, the zenoh token withdrawn) →
-exit 0.  ``--idle-exit S`` also stops once S seconds passed without a frame after the first one
-(for tests and ``hil demo``).  A failing bus is exit 1, after the files were finished.
+exit 0.  ``--idle-exit S`` also stops, the same way, once the bus is idle (for tests and ``hil demo``):
+no frame was *received* for S seconds — the time since the receive path last read a frame from
+the bus (:attr:`~hil.io.can_source.CanSource.t_last_rx_monotonic`), not since the filter last took
+one — and no frame waits in the receive queue, on two housekeeping passes (every
+:data:`HOUSEKEEPING_S`) in a row (:func:`~hil.serve.service.idle_exit_due`).  Idle counting starts
+with the first frame.  So a filter step or a stalled machine longer than S is not idleness: the
+service works off what arrived meanwhile and stops S seconds after the sender went quiet, with every
+frame received processed.  A failing bus is exit 1, after the files were finished.
 
 Bad input (docs/guide/service.md) is the pipeline's and the codec's business: counted (``/health`` rejects),
 recorded with its reason (``/mag/reject``), never a crash, never a silent filter update.  The zenoh
@@ -129,6 +135,7 @@ from hil.serve.service import (
     ServeResult,
     Service,
     enlarge_rx_buffer,
+    idle_exit_due,
     serve,
     warm_up,
 )
@@ -138,6 +145,6 @@ __all__ = [
     "HOUSEKEEPING_S", "JUNK_FLUSH_INTERVAL_S", "MCAP_CHUNK_BYTES", "RESUME_GATE_MAX_PENDING",
     "RX_BUFFER_BYTES", "SNAPSHOT_SCHEMA", "SNAPSHOT_SCHEMA_NAME", "SNAPSHOT_TOPIC", "Outputs", "ResumeGate",
     "ServeOptions", "ServeResult", "Service", "SnapshotRecorder", "build_outputs", "default_scenario_path",
-    "enlarge_rx_buffer", "iso_utc_or_none", "last_snapshot", "main", "options_from_args", "register",
-    "restore_pipeline", "resumed_path", "run", "serve", "warm_up"
+    "enlarge_rx_buffer", "idle_exit_due", "iso_utc_or_none", "last_snapshot", "main", "options_from_args",
+    "register", "restore_pipeline", "resumed_path", "run", "serve", "warm_up"
 ]

@@ -86,7 +86,8 @@ def register(subparsers: Any) -> None:
                    help=f"checkpoint (snapshot + MCAP flush) every N samples "
                         f"(default {DEFAULT_SNAPSHOT_EVERY}; also every {FLUSH_INTERVAL_S:g} s)")
     r.add_argument("--idle-exit", type=float, default=None, metavar="S",
-                   help="stop after S seconds without a frame, once frames have arrived")
+                   help="stop once no frame was received for S seconds and none is queued (counted from "
+                        "the first frame); queued frames are processed first")
     r.add_argument("--rx-queue-max", type=int, default=None, metavar="N",
                    help="frames the receive queue holds at most; beyond, new frames are dropped and "
                         "counted in /health rx_dropped (default 500000)")

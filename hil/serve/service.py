@@ -23,7 +23,7 @@ if TYPE_CHECKING:
     from hil.pipeline import Sink, StateRecord
 
 __all__ = ["DEFAULT_SNAPSHOT_EVERY", "FLUSH_INTERVAL_S", "ServeOptions", "ServeResult", "Service",
-           "enlarge_rx_buffer", "serve", "warm_up"]
+           "enlarge_rx_buffer", "idle_exit_due", "serve", "warm_up"]
 
 #: Default ``--snapshot-every``: a checkpoint at least every this many processed samples.
 DEFAULT_SNAPSHOT_EVERY = 500
@@ -97,6 +97,21 @@ def _warm_up_acquisition(b: Any, y: Any, q: Any, dt: float) -> None:
         pass
 
 
+def idle_exit_due(idle_exit_s: float | None, now_s: float, t_last_rx_s: float | None, backlog: int) -> bool:
+    """Whether ``--idle-exit`` may stop the service now: the bus has been silent for ``idle_exit_s``.
+
+    ``now_s`` and ``t_last_rx_s`` are ``time.monotonic()`` [s]; ``t_last_rx_s`` is when the latest
+    frame was read from the bus (:attr:`~hil.io.can_source.CanSource.t_last_rx_monotonic`), None
+    before the first frame (no idle counting yet); ``backlog`` is the number of frames waiting in the
+    receive queue [frames].  Never while frames wait: a consumer that was busy for longer than
+    ``idle_exit_s`` (a long filter step, a stalled machine) is not a quiet bus.  ``idle_exit_s``
+    None (no ``--idle-exit``) is never due.
+    """
+    if idle_exit_s is None or t_last_rx_s is None or backlog > 0:
+        return False
+    return now_s - t_last_rx_s >= idle_exit_s
+
+
 def enlarge_rx_buffer(bus: Any, n_bytes: int = RX_BUFFER_BYTES) -> int | None:
     """Ask for an ``n_bytes`` kernel receive buffer on a python-can bus's socket; the size granted
     [bytes] (``getsockopt``), or None when the bus has no socket we know (e.g. ``virtual``).
@@ -131,7 +146,8 @@ class ServeOptions:
 
     ``bus``: a :class:`~hil.io.can_source.CanBusConfig`; ``zenoh``: a ``zenoh.Config`` or None (no zenoh);
     paths are None for "no such output"; ``resume``: an MCAP to resume from; ``idle_exit_s``: stop
-    after that many seconds without frames (once one arrived), None = never.
+    once the bus has delivered no frame for that many seconds and the receive queue is empty (idle
+    counting starts with the first frame; :func:`idle_exit_due`), None = never.
     """
 
     bus: Any
@@ -374,9 +390,26 @@ class Service:
                          "skipped")
                 gate = None
 
+    def _idle_due(self, now: float) -> bool:
+        """:func:`idle_exit_due` for the service's receive queue (idle counting starts with the first
+        frame taken from it)."""
+        src = self.source
+        if src is None or not self.n_rx:
+            return False
+        return idle_exit_due(self.opts.idle_exit_s, now, src.t_last_rx_monotonic, src.backlog)
+
     async def _housekeeping(self) -> None:
+        """Every :data:`HOUSEKEEPING_S` [s]: idle exit, assembler time-out, interval health and
+        checkpoints, the status line.
+
+        The idle exit has to be due (:func:`idle_exit_due`) on two passes in a row: a pass that runs
+        right after the loop was busy may come before the loop has read the bus socket (or the
+        receive thread got the GIL back), and the loop passes between two housekeeping passes read
+        whatever arrived meanwhile.
+        """
         o = self.opts
         polled = True
+        idle_seen = False
         while not self._stopping:
             await asyncio.sleep(HOUSEKEEPING_S)
             now = time.monotonic()
@@ -386,10 +419,15 @@ class Service:
                 polled = True
             elif quiet_s <= ASSEMBLER_TIMEOUT_S:
                 polled = False
-            if o.idle_exit_s is not None and self.n_rx and quiet_s >= o.idle_exit_s:
-                self.say(f"no frame for {o.idle_exit_s:g} s: stopping (--idle-exit)")
-                self.stop("idle")
-                return
+            if self._idle_due(now):
+                if idle_seen:
+                    self.say(f"no frame received for {o.idle_exit_s:g} s and none queued: stopping "
+                             "(--idle-exit)")
+                    self.stop("idle")
+                    return
+                idle_seen = True
+            else:
+                idle_seen = False
             frames = self.pipe.counters.get("frames", 0)
             if now - self._t_health >= HEALTH_INTERVAL_S:
                 if frames != self._frames_at_health:
