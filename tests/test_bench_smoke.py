@@ -54,5 +54,10 @@ def test_bench_quick_json(capsys: pytest.CaptureFixture[str]) -> None:
     assert r["filterpy_numpy_ukf_update_us"] > 0 and r["ukf_update_reference_us"] > 0
     assert r["ukf_over_ekf"] == pytest.approx(r["ukf_update_us"] / r["ekf_update_us"])
     assert r["speedup_vs_filterpy"] == pytest.approx(r["filterpy_ukf_update_us"] / r["ukf_update_us"])
+    # the campaign ran its jobs on the cluster's workers (not in this process) and got the serial numbers
+    assert r["campaign_results_match"] is True and "campaign_error" not in r
+    assert r["campaign_workers_seen"] and all(w.startswith("tcp://") for w in r["campaign_workers_seen"])
+    per_min, serial_per_min = r["campaign_runs_per_min"], r["campaign_serial_runs_per_min"]
+    assert r["campaign_speedup"] == pytest.approx(per_min / serial_per_min)
     table = format_table(r)
     assert "UKF / EKF" in table and m["cpu"] in table

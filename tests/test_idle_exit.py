@@ -26,10 +26,11 @@ from pathlib import Path
 from typing import Any
 
 import can
+import pytest
 
 from hil.can.candump import read_log, to_message
 from hil.io.can_source import CanSource, can_bus_config
-from hil.serve import HOUSEKEEPING_S, ServeOptions, ServeResult, Service, idle_exit_due
+from hil.serve import ASSEMBLER_TIMEOUT_S, HOUSEKEEPING_S, ServeOptions, ServeResult, Service, idle_exit_due
 
 ROOT = Path(__file__).resolve().parents[1]
 REC = ROOT / "recordings" / "magsat-1980-02-02"
@@ -308,3 +309,88 @@ def test_stop_processes_the_frames_already_queued() -> None:
     assert svc.backlog_at_stop is not None and svc.backlog_at_stop > 0, "nothing was queued at the stop"
     assert result.frames_received == result.counters["frames"] == len(frames)
     assert result.counters["samples_decoded"] == n_samples and result.receive["n_dropped"] == 0
+
+
+# ------------------------------------------------------------------ the assembler time-out
+
+
+def test_the_assembler_time_out_counts_bus_silence() -> None:
+    from hil.serve.service import bus_quiet_s
+
+    # the consumer took its last frame 5 s ago (a stall), the bus delivered one 0.2 s ago
+    assert bus_quiet_s(100.0, t_last_taken_s=95.0, t_last_rx_s=99.8, backlog=0) == pytest.approx(0.2)
+    # frames wait in the queue: not quiet, however long ago anything was read
+    assert bus_quiet_s(100.0, t_last_taken_s=95.0, t_last_rx_s=95.0, backlog=3) == 0.0
+    # a quiet bus
+    assert bus_quiet_s(100.0, t_last_taken_s=97.0, t_last_rx_s=96.5, backlog=0) == pytest.approx(3.0)
+    assert bus_quiet_s(100.0, t_last_taken_s=97.0, t_last_rx_s=None, backlog=0) == pytest.approx(3.0)
+
+
+MID_AT = 30 * FRAMES_PER_SAMPLE + 2        #: the consumer stalls on the 2nd frame of a sample
+MID_STALL_S = 2.5 * ASSEMBLER_TIMEOUT_S    #: longer than the assembler's time-out [s]
+
+
+class _MidSampleStall(Service):
+    """A consumer that blocks the event loop for :data:`MID_STALL_S` in the middle of a sample, once,
+    while the sample's last frames (and more) arrive at the receive thread."""
+
+    def __init__(self, opts: ServeOptions) -> None:
+        super().__init__(opts)
+        self.opened = threading.Event()
+        self.stalled = threading.Event()
+        self.resumed = threading.Event()
+
+    def _open_transport(self) -> None:
+        super()._open_transport()
+        self.opened.set()
+
+    def _feed(self, fr: Any) -> None:
+        super()._feed(fr)
+        if self.pipe.counters["frames"] == MID_AT and not self.stalled.is_set():
+            self.stalled.set()
+            time.sleep(MID_STALL_S)
+            self.resumed.set()
+
+
+def test_a_stall_in_the_middle_of_a_sample_leaves_no_incomplete_sample() -> None:
+    """A stall longer than the assembler's time-out in the middle of a sample, while the sample's last
+    frames and more arrive: every sample is decoded, none is timed out."""
+    ch = unique_channel()
+    n_samples = 60
+    frames = list(itertools.islice(read_log(REC / "frames.log"), n_samples * FRAMES_PER_SAMPLE))
+    opts = ServeOptions(bus=can_bus_config("virtual", ch), scenario_path=REC / "scenario.toml",
+                        mcap_path=None, idle_exit_s=IDLE_S, quiet=True)
+    svc = _MidSampleStall(opts)
+
+    def send() -> None:
+        if not svc.opened.wait(WAIT_S):
+            return
+        tx = can.Bus(interface="virtual", channel=ch)
+        try:
+            for k in range(0, len(frames), FRAMES_PER_SAMPLE):
+                for fr in frames[k:k + FRAMES_PER_SAMPLE]:
+                    tx.send(to_message(fr))
+                # through the stall the sender keeps going, with a sample every 0.1 s
+                time.sleep(0.1 if svc.stalled.is_set() and not svc.resumed.is_set() else PACE_S)
+        finally:
+            tx.shutdown()
+
+    async def main() -> ServeResult:
+        watchdog = asyncio.get_running_loop().call_later(WATCHDOG_S, svc.stop, "watchdog")
+        try:
+            return await svc.run()
+        finally:
+            watchdog.cancel()
+
+    sender = threading.Thread(target=send, name="mid-sample sender", daemon=True)
+    sender.start()
+    try:
+        result = asyncio.run(main())
+    finally:
+        svc.opened.set()
+        sender.join(2 * WAIT_S)
+    assert svc.stalled.is_set() and svc.resumed.is_set(), "the consumer never stalled"
+    assert result.stop_reason == "idle"
+    assert result.frames_received == result.counters["frames"] == len(frames)
+    assert result.rejects.get("incomplete_sample", 0) == 0
+    assert result.counters["samples_decoded"] == n_samples

@@ -89,7 +89,8 @@ What is measured (all on the shipped recording ``recordings/magsat-1980-02-02``,
 ``--quick`` (for ``tests/test_bench_smoke.py``): fewer samples and one pass (8 for FilterPy with
 the numpy models), a 2 h arc for
 ``hil estimate`` (``estimate_48h_12s_s`` then *extrapolated* ×14,400/N and flagged in ``notes``), one
-short service step used for both throughput and latency, one campaign job per core over 1 h arcs.  ``--json`` prints one object with at least
+short service step used for both throughput and latency, one campaign job per core over 1 h arcs.
+``--json`` prints one object with at least
 :data:`~hil.bench.figures.BENCH_KEYS` plus ``machine``, ``date_utc``, ``command`` and per-part
 details.  ``--page PATH`` writes the page docs/reference/benchmarks.md from the figures
 (:func:`~hil.bench.report.render_page`: the targets of :data:`~hil.bench.figures.TARGETS` with

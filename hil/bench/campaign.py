@@ -22,7 +22,8 @@ __all__ = ["CAMPAIGN_SEED", "campaign_jobs", "campaign_throughput"]
 #: The seed of the benchmark's draws (``hil sweep --seed``).
 CAMPAIGN_SEED = 1
 #: Result keys of a sweep run that depend on the computation alone (compared between the two passes).
-_COMPARED = ("converged", "good_from_h", "rss_mean_km", "rss_max_km", "bound_sigma_km", "coverage", "nis_mean")
+_COMPARED = ("converged", "good_from_h", "rss_mean_km", "rss_max_km", "bound_sigma_km", "coverage",
+             "nis_mean")
 
 
 def campaign_jobs(n: int, arc_h: float, work: Path) -> list[dict[str, Any]]:
@@ -40,7 +41,8 @@ def _same(a: dict[str, Any] | None, b: dict[str, Any] | None) -> bool:
     return all(a.get(k) == b.get(k) for k in _COMPARED)
 
 
-def campaign_throughput(work_dir: str | Path, quick: bool = False, workers: int | None = None) -> dict[str, Any]:
+def campaign_throughput(work_dir: str | Path, quick: bool = False,
+                        workers: int | None = None) -> dict[str, Any]:
     """Sweep runs per minute on a local cluster of ``workers`` (default: the usable cores) and one after
     the other in this process, over the same jobs (module docstring)."""
     from hil.campaign import run_campaign

@@ -14,8 +14,8 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, TextIO
 
-from hil.bench.figures import BENCH_KEYS, TARGETS, default_recording, machine_info, met
 from hil.bench.campaign import campaign_throughput
+from hil.bench.figures import BENCH_KEYS, TARGETS, default_recording, machine_info, met
 from hil.bench.filters import filter_costs
 from hil.bench.offline import estimate_timing
 from hil.bench.report import format_table, write_page

@@ -2,7 +2,8 @@
 on and the machine that measures them.
 
 Nothing here measures anything; the measuring modules (:mod:`hil.bench.filters`,
-:mod:`hil.bench.offline`, :mod:`hil.bench.service`, :mod:`hil.bench.campaign`) and the report (:mod:`hil.bench.report`) share
+:mod:`hil.bench.offline`, :mod:`hil.bench.service`, :mod:`hil.bench.campaign`) and the report
+(:mod:`hil.bench.report`) share
 these definitions.
 """
 
@@ -29,7 +30,8 @@ __all__ = [
 BENCH_KEYS: tuple[str, ...] = (
     "ukf_update_us", "ekf_update_us", "ukf_over_ekf", "filterpy_ukf_update_us", "speedup_vs_filterpy",
     "estimate_48h_12s_s", "service_frames_per_s", "service_frames_lost", "latency_p50_ms", "latency_p99_ms",
-    "estimate_48h_12s_pipeline_s", "campaign_runs_per_min", "campaign_serial_runs_per_min", "campaign_speedup",
+    "estimate_48h_12s_pipeline_s", "campaign_runs_per_min", "campaign_serial_runs_per_min",
+    "campaign_speedup",
 )
 #: Targets (docs/reference/benchmarks.md): a target is met when the measured value is on the right side of it.
 TARGETS: dict[str, tuple[str, float]] = {

@@ -181,7 +181,7 @@ def _peers_section(r: dict[str, Any]) -> list[str]:
 
 
 def _campaign_section(r: dict[str, Any]) -> list[str]:
-    if _number(r.get("campaign_runs_per_min")) is None and _number(r.get("campaign_serial_runs_per_min")) is None:
+    if all(_number(r.get(k)) is None for k in ("campaign_runs_per_min", "campaign_serial_runs_per_min")):
         return []
     speedup = _number(r.get("campaign_speedup"))
     match = r.get("campaign_results_match")

@@ -191,7 +191,8 @@ class Environment:
 
     def __post_init__(self) -> None:
         if self.orientation not in ("exact", "interpolated"):
-            raise ValueError(f"Environment: orientation must be 'exact' or 'interpolated', got {self.orientation!r}")
+            raise ValueError("Environment: orientation must be 'exact' or 'interpolated', "
+                             f"got {self.orientation!r}")
         if self.third_body == "de421" and self._de421 is None:
             self._de421 = DE421Ephemeris()
 

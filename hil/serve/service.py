@@ -112,6 +112,17 @@ def idle_exit_due(idle_exit_s: float | None, now_s: float, t_last_rx_s: float | 
     return now_s - t_last_rx_s >= idle_exit_s
 
 
+def bus_quiet_s(now_s: float, t_last_taken_s: float, t_last_rx_s: float | None, backlog: int) -> float:
+    """How long [s] the bus has been quiet, for the assembler's time-out: since the later of the last
+    frame taken from the receive queue (``t_last_taken_s``) and the last one read from the bus
+    (``t_last_rx_s``, None before the first), all ``time.monotonic()`` [s]; 0 while ``backlog``
+    frames wait in the queue.  A sample whose last frames wait behind a long filter step is not
+    incomplete."""
+    if backlog > 0:
+        return 0.0
+    return now_s - (t_last_taken_s if t_last_rx_s is None else max(t_last_taken_s, t_last_rx_s))
+
+
 def enlarge_rx_buffer(bus: Any, n_bytes: int = RX_BUFFER_BYTES) -> int | None:
     """Ask for an ``n_bytes`` kernel receive buffer on a python-can bus's socket; the size granted
     [bytes] (``getsockopt``), or None when the bus has no socket we know (e.g. ``virtual``).
@@ -398,6 +409,13 @@ class Service:
             return False
         return idle_exit_due(self.opts.idle_exit_s, now, src.t_last_rx_monotonic, src.backlog)
 
+    def _bus_quiet_s(self, now: float) -> float:
+        """:func:`bus_quiet_s` of the service's receive queue."""
+        src = self.source
+        if src is None:
+            return now - self._t_last_frame
+        return bus_quiet_s(now, self._t_last_frame, src.t_last_rx_monotonic, src.backlog)
+
     async def _housekeeping(self) -> None:
         """Every :data:`HOUSEKEEPING_S` [s]: idle exit, assembler time-out, interval health and
         checkpoints, the status line.
@@ -413,7 +431,7 @@ class Service:
         while not self._stopping:
             await asyncio.sleep(HOUSEKEEPING_S)
             now = time.monotonic()
-            quiet_s = now - self._t_last_frame
+            quiet_s = self._bus_quiet_s(now)
             if self.n_rx and quiet_s > ASSEMBLER_TIMEOUT_S and not polled:
                 self.pipe.poll(time.time())
                 polled = True
