@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+import scipy.linalg
 
 from hil.estimation.batch import BatchSample, batch_fit
 from hil.estimation.lock import MODES, NIS_CLIP, LockMonitor, physically_possible
@@ -119,12 +120,27 @@ def test_batch_fit_finds_the_orbit_from_500_km_and_says_how_well(recording: Path
     sol = batch_fit(b.process, b.layout, samples, 0.0, b.x0, b.P0)
     err = sol.x0[:3] - r_true
     assert np.linalg.norm(b.x0[:3] - r_true) > 500e3
-    # the fit explains the data: χ²/dof of a consistent fit is 1 ± √(2/dof) (dof ≈ 200)
+    # the fit explains the data: χ²/dof of a consistent fit is 1 ± √(2/dof) (dof ≈ 380)
     assert 0.7 < sol.chi2_dof < 1.5
     # and its covariance covers its error (NEES of 3 position axes below the 99.9 % point of χ²₃ = 16.3)
     nees = float(err @ np.linalg.solve(sol.P0[:3, :3], err))
     assert nees < 16.3, (np.linalg.norm(err), nees)
     assert np.linalg.norm(err) < 20e3
+
+
+def test_the_batch_fit_holds_the_information_of_every_sample_of_the_arc(recording: Path) -> None:
+    """Each sample is weighted with the noise of its cadence, so the fit uses every one of a default arc:
+    every fourth of them holds a quarter of the information (the rows of the Jacobian change little over
+    the 2 min between neighbours), and its position covariance is four times larger, each eigenvalue
+    within the quarter's own sampling of the arc (interleaved subsets differ by the change of the rows
+    over one interval, a few % of a revolution's variation)."""
+    b, samples = _samples(recording, 3.2)
+    assert len(samples) > 300
+    full = batch_fit(b.process, b.layout, samples, 0.0, b.x0, b.P0)
+    quarter = batch_fit(b.process, b.layout, samples[::4], 0.0, b.x0, b.P0)
+    assert full.n_samples == len(samples) and quarter.n_samples == len(samples[::4])
+    ratio = scipy.linalg.eigh(quarter.P0[:3, :3], full.P0[:3, :3], eigvals_only=True)
+    np.testing.assert_allclose(ratio, 4.0, rtol=0.15)
 
 
 def test_the_batch_hands_the_consider_parameters_over_with_their_correlation(recording: Path) -> None:

@@ -37,13 +37,21 @@ from numpy.typing import NDArray
 
 from hil.physics.orbits import rsw_matrix
 
-__all__ = ["ARC_FRACTIONS", "BatchSample", "BatchSolution", "batch_fit"]
+__all__ = ["ARC_FRACTIONS", "MAX_SAMPLES", "BatchSample", "BatchSolution", "batch_fit"]
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
 #: Arc stages, as fractions of the buffered arc: each stage fits the samples up to that fraction.
 ARC_FRACTIONS: tuple[float, ...] = (0.15, 0.35, 0.65, 1.0)
+#: Samples a fit uses at most.  Every sample of a default arc is used: two revolutions at the top of the
+#: LEO envelope (1500 km perigee, e 0.02: 3.98 h) at the finest cadence (10 s) are 1435 samples, twice
+#: that once a rejected arc has grown (:data:`hil.estimation.acquisition.ARC_GROWTH`).  The samples are
+#: weighted with the noise of the cadence they were taken at (the sensor's, and the field error's
+#: equivalent white noise at that cadence), so an arc thinned by a factor k would hand over a covariance
+#: k times the one its information supports.  Longer arcs (a scenario's ``arc_h``) are thinned evenly to
+#: this many: the cost is proportional to the samples.
+MAX_SAMPLES = 3000
 #: Forward-difference steps: position m, velocity m/s, bias nT.
 _STEP_R_M, _STEP_V_M_S, _STEP_BIAS_NT = 20.0, 0.02, 0.5
 #: Difference step of the consider parameters (Gauss-coefficient corrections), nT.
@@ -129,14 +137,14 @@ def _consider_covariance(process: Any, layout: Any, samples: Sequence[BatchSampl
 
 def batch_fit(process: Any, layout: Any, samples: Sequence[BatchSample], t0_s: float, x_prior: FloatArray,
               P_prior: FloatArray, *, start_sigma_m: float = 0.0, max_iter: int = 12,
-              max_samples: int = 120, consider_sigma_nT: FloatArray | None = None,
+              max_samples: int = MAX_SAMPLES, consider_sigma_nT: FloatArray | None = None,
               covariance_scale: float = 1.0) -> BatchSolution:
     """Fit ``x(t0_s)`` to ``samples`` (sorted by time, all ≥ ``t0_s``); see the module docstring.
 
     ``x_prior`` (n,), ``P_prior`` (n, n): the a-priori state at ``t0_s`` and its covariance (its
     position/velocity/bias block regularises the fit; every other state is held at ``x_prior``).
     ``start_sigma_m``: displacement of the extra starting points along and across the track (0: one
-    start).  ``max_samples``: the arc is thinned evenly to at most this many samples.
+    start).  ``max_samples``: the arc is thinned evenly to at most this many samples (:data:`MAX_SAMPLES`).
     ``consider_sigma_nT`` (n_consider,): a-priori σ of the layout's consider parameters (held at
     ``x_prior``); the solution's covariance then carries their effect, the consider covariance
     ``P_pp = A⁻¹ + S P_cc Sᵀ``, ``P_pc = S P_cc`` with ``S = −A⁻¹ J J_cᵀ`` the sensitivity of the fit to
