@@ -111,7 +111,32 @@ WAIT_S = 30.0                        #: bound of every wait for the other side [
 WATCHDOG_S = 180.0                   #: the service is stopped by force after this long [s] (a failure)
 
 
-class _StallingService(Service):
+class _OpenedService(Service):
+    """A service that tells the test thread when its bus is open (:attr:`opened`)."""
+
+    def __init__(self, opts: ServeOptions) -> None:
+        super().__init__(opts)
+        self.opened = threading.Event()
+
+    def _open_transport(self) -> None:
+        super()._open_transport()
+        self.opened.set()
+
+
+def run_with_watchdog(svc: Service) -> ServeResult:
+    """``svc.run()`` in a fresh event loop, stopped by force after :data:`WATCHDOG_S` (a failure)."""
+
+    async def main() -> ServeResult:
+        watchdog = asyncio.get_running_loop().call_later(WATCHDOG_S, svc.stop, "watchdog")
+        try:
+            return await svc.run()
+        finally:
+            watchdog.cancel()
+
+    return asyncio.run(main())
+
+
+class _StallingService(_OpenedService):
     """A service whose consumer blocks the event loop for :data:`STALL_S` once (a filter step longer
     than ``--idle-exit``) while the sender keeps sending.
 
@@ -126,16 +151,11 @@ class _StallingService(Service):
 
     def __init__(self, opts: ServeOptions) -> None:
         super().__init__(opts)
-        self.opened = threading.Event()
         self.go = threading.Event()
         self.stalled = threading.Event()
         self.resumed = threading.Event()
         self.t_stop: float | None = None
         self.backlog_at_stop: int | None = None
-
-    def _open_transport(self) -> None:
-        super()._open_transport()
-        self.opened.set()
 
     def _feed(self, fr: Any) -> None:
         super()._feed(fr)
@@ -219,16 +239,9 @@ def test_a_stalled_consumer_is_not_idle_and_every_frame_is_processed() -> None:
     svc = _StallingService(opts)
     sender = _Sender(svc, ch)
 
-    async def main() -> ServeResult:
-        watchdog = asyncio.get_running_loop().call_later(WATCHDOG_S, svc.stop, "watchdog")
-        try:
-            return await svc.run()
-        finally:
-            watchdog.cancel()
-
     sender.start()
     try:
-        result = asyncio.run(main())
+        result = run_with_watchdog(svc)
     finally:
         svc.opened.set()  # a service that failed early must not leave the sender waiting long
         sender.join(2 * WAIT_S)
@@ -250,20 +263,15 @@ def test_a_stalled_consumer_is_not_idle_and_every_frame_is_processed() -> None:
     assert result.rejects.get("incomplete_sample", 0) == 0
 
 
-class _StopWithBacklog(Service):
+class _StopWithBacklog(_OpenedService):
     """A service stopped (as ``--idle-exit`` or a signal stops it) while frames wait in its queue:
     the consumer blocks on its first sample until the whole burst is at the receive thread, then
     :meth:`stop` runs on the loop after the thread's hand-overs."""
 
     def __init__(self, opts: ServeOptions, sent: threading.Event) -> None:
         super().__init__(opts)
-        self.opened = threading.Event()
         self.sent = sent
         self.backlog_at_stop: int | None = None
-
-    def _open_transport(self) -> None:
-        super()._open_transport()
-        self.opened.set()
 
     def _feed(self, fr: Any) -> None:
         super()._feed(fr)
@@ -330,19 +338,14 @@ MID_AT = 30 * FRAMES_PER_SAMPLE + 2        #: the consumer stalls on the 2nd fra
 MID_STALL_S = 2.5 * ASSEMBLER_TIMEOUT_S    #: longer than the assembler's time-out [s]
 
 
-class _MidSampleStall(Service):
+class _MidSampleStall(_OpenedService):
     """A consumer that blocks the event loop for :data:`MID_STALL_S` in the middle of a sample, once,
     while the sample's last frames (and more) arrive at the receive thread."""
 
     def __init__(self, opts: ServeOptions) -> None:
         super().__init__(opts)
-        self.opened = threading.Event()
         self.stalled = threading.Event()
         self.resumed = threading.Event()
-
-    def _open_transport(self) -> None:
-        super()._open_transport()
-        self.opened.set()
 
     def _feed(self, fr: Any) -> None:
         super()._feed(fr)
@@ -375,17 +378,10 @@ def test_a_stall_in_the_middle_of_a_sample_leaves_no_incomplete_sample() -> None
         finally:
             tx.shutdown()
 
-    async def main() -> ServeResult:
-        watchdog = asyncio.get_running_loop().call_later(WATCHDOG_S, svc.stop, "watchdog")
-        try:
-            return await svc.run()
-        finally:
-            watchdog.cancel()
-
     sender = threading.Thread(target=send, name="mid-sample sender", daemon=True)
     sender.start()
     try:
-        result = asyncio.run(main())
+        result = run_with_watchdog(svc)
     finally:
         svc.opened.set()
         sender.join(2 * WAIT_S)
