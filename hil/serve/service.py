@@ -23,7 +23,7 @@ if TYPE_CHECKING:
     from hil.pipeline import Sink, StateRecord
 
 __all__ = ["DEFAULT_SNAPSHOT_EVERY", "FLUSH_INTERVAL_S", "ServeOptions", "ServeResult", "Service",
-           "enlarge_rx_buffer", "idle_exit_due", "serve", "warm_up"]
+           "bus_quiet_s", "enlarge_rx_buffer", "idle_exit_due", "serve", "warm_up"]
 
 #: Default ``--snapshot-every``: a checkpoint at least every this many processed samples.
 DEFAULT_SNAPSHOT_EVERY = 500
