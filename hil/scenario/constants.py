@@ -11,6 +11,7 @@ from hil.physics.constants import WGS84_A_M
 __all__ = [
     "DEFAULT_GRAVITY_BY_CASE",
     "DERIVED_CORRECTION_DEGREE",
+    "DERIVED_CORRECTION_DEGREE_VECTOR",
     "DYNAMICS_CASES",
     "EARTH_RADIUS_KM",
     "ECCENTRICITY_TOLERANCE",
@@ -38,8 +39,10 @@ GRAVITY_MODELS: dict[str, int] = {"EGM96": 70, "JGM3": 70}
 #: The paper's dynamic models (Table 1).
 DYNAMICS_CASES: tuple[str, ...] = ("A", "B", "C", "D", "E")
 #: Degree of the Gauss-coefficient corrections the filter estimates when it flies the field error model
-#: (``filter.field_error.degree`` unset; docs/field-model-error.md).
+#: (``filter.field_error.degree`` unset; docs/field-model-error.md): with a scalar magnetometer.
 DERIVED_CORRECTION_DEGREE = 4
+#: The same with the vector measurement, whose three components per sample pin down more coefficients.
+DERIVED_CORRECTION_DEGREE_VECTOR = 6
 #: Filter gravity field (degree, order) per case (paper Table 1): A 20×20, B 2×0, C 4×4, D 2×0, E 4×4.
 DEFAULT_GRAVITY_BY_CASE: dict[str, tuple[int, int]] = {
     "A": (20, 20),

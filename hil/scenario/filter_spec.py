@@ -15,6 +15,7 @@ from hil.errors import ConfigError
 from hil.scenario.constants import (
     DEFAULT_GRAVITY_BY_CASE,
     DERIVED_CORRECTION_DEGREE,
+    DERIVED_CORRECTION_DEGREE_VECTOR,
     DYNAMICS_CASES,
     FIELD_MODELS,
     GRAVITY_MODELS,
@@ -164,7 +165,8 @@ class FilterSpec:
         toml="model")
     consider_field_degree: int | None = integer(
         None, "corrections to the Gauss coefficients of degrees 1..D (D (D + 2) states), 0 = off; "
-        "derived: 4 with the error model, else 0", lo=0, hi=6, derived=True, sub=_FE, toml="degree")
+        "derived: with the error model 4 (scalar) or 6 (vector measurement), else 0", lo=0, hi=6,
+        derived=True, sub=_FE, toml="degree")
     field_correction: str | None = choice(
         None, "how they are flown: estimate (updated) or consider (Schmidt, zero gain); derived: "
         "estimate with the error model, else consider", ("consider", "estimate"), derived=True, sub=_FE,
@@ -278,11 +280,14 @@ class FilterSpec:
 
     @property
     def resolved_consider_degree(self) -> int:
-        """``consider_field_degree``, or when unset :data:`DERIVED_CORRECTION_DEGREE` with the field error
-        model and 0 without."""
+        """``consider_field_degree``, or when unset, with the field error model,
+        :data:`DERIVED_CORRECTION_DEGREE` (scalar) or :data:`DERIVED_CORRECTION_DEGREE_VECTOR` (vector
+        measurement), and 0 without."""
         if self.consider_field_degree is not None:
             return int(self.consider_field_degree)
-        return DERIVED_CORRECTION_DEGREE if self.field_model_error_on else 0
+        if not self.field_model_error_on:
+            return 0
+        return DERIVED_CORRECTION_DEGREE_VECTOR if self.measurement == "vector" else DERIVED_CORRECTION_DEGREE
 
     @property
     def resolved_field_correction(self) -> str:
