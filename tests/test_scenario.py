@@ -90,6 +90,11 @@ def test_table2_example_is_the_spec_example() -> None:
     assert (f.alpha, f.beta, f.kappa) == (1.0, 2.0, "3-L")
     # 7 states + 4 process-noise inputs, and the field error model's 24 degree-1–4 corrections and rotation
     assert (f.L, f.resolved_kappa, f.n_consider) == (36, -33.0, 25)
+    # the vector measurement: corrections to degree 6 (48) and the rotation; an explicit degree wins
+    fv = dataclasses.replace(f, measurement="vector")
+    assert (fv.resolved_consider_degree, fv.n_consider) == (6, 49)
+    assert dataclasses.replace(fv, consider_field_degree=3).n_consider == 16
+    assert dataclasses.replace(fv, field_model_error="off").resolved_consider_degree == 0
 
 
 def test_magsat_example() -> None:
