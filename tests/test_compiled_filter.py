@@ -106,15 +106,17 @@ def test_ukf_consider_rsw_vector_bias_matches_reference(scenario: Scenario) -> N
 @pytest.mark.parametrize("measurement", [None, "vector"])
 def test_ukf_field_corrections_and_rotation_match_reference(scenario: Scenario,
                                                              measurement: str | None) -> None:
-    """The derived field-model error (corrections of degrees 1–4 and the rotation, estimated) without the
-    ring current, scalar and vector with three biases: the update kernel's own correction terms."""
+    """The derived field-model error (corrections of degrees 1–4, or 1–6 for the vector measurement, and
+    the rotation, estimated) without the ring current, scalar and vector with three biases: the update
+    kernel's own correction terms."""
     f = replace(scenario.filter, estimate_external_field=False, measurement=measurement,
                 estimate_bias="xyz" if measurement else scenario.filter.estimate_bias)
     sc = replace(scenario, filter=f)
     ref, _ = _run(sc, "reference", 120)
     cmp_, f_cmp = _run(sc, "compiled", 120)
     lay = build_filter(sc).layout
-    assert (lay.n_consider, lay.n_rotation, lay.n_external) == (24, 1, 0) and f_cmp.consider is None
+    n_corr = 24 if measurement is None else 48  # degrees 1–4 (scalar) or 1–6 (vector)
+    assert (lay.n_consider, lay.n_rotation, lay.n_external) == (n_corr, 1, 0) and f_cmp.consider is None
     assert float(np.abs(np.array(ref.x)[-1, lay.consider]).max()) > 0.0  # the corrections moved
     _assert_agree(cmp_, ref)
 

@@ -328,7 +328,8 @@ def test_compiled_correction_terms_are_the_basis_fields(measurement: str) -> Non
     b = build_filter(parse_scenario(text))
     lay = b.layout
     mdl = b.measurement.for_sample(np.array([0.9, 0.1, -0.3, 0.2]) / np.linalg.norm([0.9, 0.1, -0.3, 0.2]))
-    assert mdl._ctab is not None and lay.n_field == 25
+    # the derived corrections: degrees 1–4 (scalar) or 1–6 (vector), and the rotation
+    assert mdl._ctab is not None and lay.n_field == (25 if measurement == "scalar" else 49)
     rng = np.random.default_rng(3)
     xs = np.tile(b.x0, (40, 1))
     xs[:, lay.r] += rng.normal(0.0, 3e5, (40, 3))
