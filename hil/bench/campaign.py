@@ -12,7 +12,6 @@ kernels are already loaded.  Both must give the same numbers (``campaign_results
 from __future__ import annotations
 
 import math
-import os
 import time
 from pathlib import Path
 from typing import Any
@@ -45,14 +44,11 @@ def campaign_throughput(work_dir: str | Path, quick: bool = False,
                         workers: int | None = None) -> dict[str, Any]:
     """Sweep runs per minute on a local cluster of ``workers`` (default: the usable cores) and one after
     the other in this process, over the same jobs (module docstring)."""
+    from hil.bench.figures import usable_cores
     from hil.campaign import run_campaign
     from hil.sweep import run_one
 
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        cores = os.cpu_count() or 1
-    n_workers = max(1, int(workers or cores))
+    n_workers = max(1, int(workers or usable_cores()))
     n_jobs, arc_h = (n_workers, 1.0) if quick else (2 * n_workers, 6.0)
     work = Path(work_dir)
     work.mkdir(parents=True, exist_ok=True)

@@ -24,6 +24,7 @@ __all__ = [
     "default_recording",
     "machine_info",
     "met",
+    "usable_cores",
 ]
 
 #: Keys every ``hil bench --json`` object has (docs/reference/benchmarks.md).
@@ -83,12 +84,17 @@ def _version(name: str) -> str | None:
         return None
 
 
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity; the logical cores where that is unknown)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
 def machine_info() -> dict[str, Any]:
     """CPU model, cores (logical and usable), load average, OS and the versions that matter."""
-    try:
-        usable = len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        usable = os.cpu_count() or 0
+    usable = usable_cores()
     try:
         load = [round(x, 2) for x in os.getloadavg()]
     except OSError:
