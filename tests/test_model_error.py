@@ -24,8 +24,10 @@ from hil.geomag.model_error import (
     equivalent_white_sigma_nT,
     interpolation_shape,
     magnitude_sigma_nT,
+    carried_degrees,
     main_field_is_definitive,
     newest_main_field_epoch,
+    omission_sigma_nT,
     rotation_derivative,
     rotation_sigma_rad,
 )
@@ -66,7 +68,10 @@ def test_definitive_and_provisional_generations() -> None:
     # the interval is the table's σ_interp; zero at the model epochs
     np.testing.assert_allclose(coefficient_sigma_nT("IGRF9", 1998.5),
                                t["sigma_interp_nT"] * 3.5 * 1.5 / (25.0 / math.sqrt(30.0)))
-    np.testing.assert_allclose(coefficient_sigma_nT("IGRF9", 1995.0), 0.0, atol=1e-12)
+    # (its DGRF 1995 stops at degree 10: degrees 11–13 are missing whole there)
+    np.testing.assert_allclose(coefficient_sigma_nT("IGRF9", 1995.0), omission_sigma_nT("IGRF9", 1995.0),
+                               atol=1e-12)
+    assert np.all(omission_sigma_nT("IGRF9", 1995.0)[:11] == 0.0)
     shape = np.array([interpolation_shape(1995.0 + s) for s in np.linspace(0.0, 5.0, 50001)])
     assert math.sqrt(float(np.mean(shape**2))) == pytest.approx(1.0, rel=1e-3)
     # just after a definitive epoch: the secular-variation error alone, σ_SV Δt
@@ -74,6 +79,28 @@ def test_definitive_and_provisional_generations() -> None:
     # after the epoch the error grows with the secular-variation error
     s0, s2, s4 = (coefficient_sigma_nT("IGRF8", y) for y in (2000.0, 2002.0, 2004.0))
     assert np.all(s0[1:] <= s2[1:]) and np.all(s2[1:] <= s4[1:]) and s4[1] > 2.0 * s0[1]
+
+
+def test_degrees_a_model_leaves_out_are_missing_whole() -> None:
+    """IGRF8 (like IGRF3–7) stops at degree 10: its error in degrees 11–13 is the field of those degrees,
+    not a forecast error.  The fit uses a degree only where both the generation and the reference carry
+    it (the DGRFs before 2000 stop at degree 10 too, so those rows say nothing about degrees 11–13)."""
+    g8, h8 = load_generation("IGRF8").coefficients(2002.0)
+    g9, h9 = load_generation("IGRF9").coefficients(2002.0)
+    assert carried_degrees(g8, h8)[1:].tolist() == [True] * 10 + [False] * 3
+    assert carried_degrees(g9, h9)[1:].all()
+    np.testing.assert_array_equal(omission_sigma_nT("IGRF9", 2002.0), 0.0)
+    om = omission_sigma_nT("IGRF8", 2002.0)
+    assert np.all(om[:11] == 0.0) and np.all(om[11:] > 0.0)
+    # against the degrees' actual RMS coefficient in the truth of the realistic regime, IGRF10 (the
+    # model's value is the mean over other generations and epochs: the spectrum changes by a few % a decade)
+    s8 = coefficient_sigma_nT("IGRF8", 2002.0)
+    g10, h10 = load_generation("IGRF10").coefficients(2002.0)
+    for n in (11, 12, 13):
+        actual = math.sqrt(float(np.mean(np.concatenate([g10[n, : n + 1] - g8[n, : n + 1],
+                                                          h10[n, 1 : n + 1] - h8[n, 1 : n + 1]]) ** 2)))
+        assert s8[n] == pytest.approx(actual, rel=0.2), (n, s8[n], actual)
+        assert s8[n] > 3.0 * coefficient_sigma_nT("IGRF9", 2002.0)[n]  # a degree-13 model: forecast error only
 
 
 @pytest.mark.parametrize(("filt", "year"), [("IGRF10", 2006.0), ("IGRF10", 2009.0), ("IGRF8", 2002.0),

@@ -51,10 +51,10 @@ from numpy.typing import NDArray
 from hil.errors import ConfigError
 from hil.physics.constants import IGRF_REFERENCE_RADIUS_M
 
-__all__ = ["POPULATION", "REFERENCE_GENERATION", "RELEASE_YEAR", "coefficient_sigma_nT", "correlation_time_s",
-           "degree_error_table", "equivalent_white_sigma_nT", "interpolation_shape", "magnitude_sigma_nT",
-           "magnitude_variance_by_degree_nT2", "main_field_is_definitive", "newest_main_field_epoch",
-           "rotation_derivative", "rotation_sigma_rad"]
+__all__ = ["POPULATION", "REFERENCE_GENERATION", "RELEASE_YEAR", "carried_degrees", "coefficient_sigma_nT",
+           "correlation_time_s", "degree_error_table", "equivalent_white_sigma_nT", "interpolation_shape",
+           "magnitude_sigma_nT", "magnitude_variance_by_degree_nT2", "main_field_is_definitive",
+           "newest_main_field_epoch", "omission_sigma_nT", "rotation_derivative", "rotation_sigma_rad"]
 
 FloatArray = NDArray[np.float64]
 
@@ -110,6 +110,7 @@ def degree_error_table() -> dict[str, FloatArray]:
     rows_dt: list[float] = []
     rows_prov: list[float] = []
     rows_ms: list[FloatArray] = []
+    power: list[FloatArray] = []
     for name in POPULATION:
         m = load_generation(name)
         key = np.concatenate([m.g[:, :, -2].ravel(), m.h[:, :, -2].ravel(), m.g[:, :, -1].ravel()])
@@ -117,36 +118,51 @@ def degree_error_table() -> dict[str, FloatArray]:
             continue
         seen.append(key)
         t0 = float(m.epochs_yr[-2])
+        carried = carried_degrees(*m.coefficients(t0))
+        power.append(np.where(carried, _rms_by_degree(*m.coefficients(t0)), np.nan))
         for dt in _DT_YR:
             g1, h1 = m.coefficients(t0 + dt)
             g2, h2 = ref.coefficients(t0 + dt)
             n1 = min(g1.shape[0], g2.shape[0])
             rows_dt.append(float(dt))
             rows_prov.append(0.0 if main_field_is_definitive(name) else 1.0)
-            rows_ms.append(_rms_by_degree(g1[:n1, :n1] - g2[:n1, :n1], h1[:n1, :n1] - h2[:n1, :n1]))
+            ms_row = _rms_by_degree(g1[:n1, :n1] - g2[:n1, :n1], h1[:n1, :n1] - h2[:n1, :n1])
+            # a degree informs the fit only where both models carry it; a degree the generation leaves
+            # out is its omission error (:func:`omission_sigma_nT`), not a forecast error
+            rows_ms.append(np.where(carried & carried_degrees(g2, h2), ms_row, np.nan))
     dt_arr = np.asarray(rows_dt)
     ms = np.asarray(rows_ms)
     mf = np.zeros(NMAX + 1)
     sv = np.zeros(NMAX + 1)
     prov = np.asarray(rows_prov)
-    at0 = (dt_arr == 0.0) & (prov == 1.0)
     for n in range(1, NMAX + 1):
+        ok = np.isfinite(ms[:, n])
+        at0 = ok & (dt_arr == 0.0) & (prov == 1.0)
         mf2 = float(np.mean(ms[at0, n])) if at0.any() else 0.0
-        later = dt_arr > 0.0
+        later = ok & (dt_arr > 0.0)
         resid = ms[later, n] - prov[later] * mf2
         d2 = dt_arr[later] ** 2
-        sv2 = max(float(resid @ d2) / float(d2 @ d2), 0.0)
+        sv2 = max(float(resid @ d2) / float(d2 @ d2), 0.0) if later.any() else 0.0
         mf[n], sv[n] = math.sqrt(mf2), math.sqrt(sv2)
-    # interpolation error inside the definitive span: second differences of the reference's DGRFs
-    acc_ms = np.zeros(NMAX + 1)
+    # interpolation error inside the definitive span: second differences of the reference's DGRFs, of
+    # the degrees all three models of a difference carry (the DGRFs before 2000 stop at degree 10)
+    acc_sum = np.zeros(NMAX + 1)
+    acc_n = np.zeros(NMAX + 1)
     cs = [ref.coefficients(float(t)) for t in _DGRF_EPOCHS]
     for k in range(1, len(cs) - 1):
         dg = (cs[k + 1][0] - 2.0 * cs[k][0] + cs[k - 1][0]) / 25.0
         dh = (cs[k + 1][1] - 2.0 * cs[k][1] + cs[k - 1][1]) / 25.0
-        acc_ms += _rms_by_degree(dg, dh)
-    acc = np.sqrt(acc_ms / (len(cs) - 2))
+        both = carried_degrees(*cs[k - 1]) & carried_degrees(*cs[k]) & carried_degrees(*cs[k + 1])
+        acc_sum += np.where(both, _rms_by_degree(dg, dh), 0.0)
+        acc_n += both
+    acc = np.sqrt(np.divide(acc_sum, acc_n, out=np.zeros(NMAX + 1), where=acc_n > 0))
     interp = acc * 25.0 / (2.0 * math.sqrt(30.0))
-    out = {"sigma_mf_nT": mf, "sigma_sv_nT_yr": sv, "sigma_interp_nT": interp}
+    pw = np.asarray(power)
+    field_rms = np.zeros(NMAX + 1)
+    for n in range(1, NMAX + 1):
+        vals = pw[np.isfinite(pw[:, n]), n]
+        field_rms[n] = math.sqrt(float(np.mean(vals))) if vals.size else 0.0
+    out = {"sigma_mf_nT": mf, "sigma_sv_nT_yr": sv, "sigma_interp_nT": interp, "field_rms_nT": field_rms}
     for v in out.values():
         v.setflags(write=False)
     return out
@@ -166,9 +182,35 @@ def coefficient_sigma_nT(model: str, decimal_year: float) -> FloatArray:
     mf = 0.0 if main_field_is_definitive(model) else 1.0
     if dt < 0.0:  # interpolating towards the newest main field, weight w of that epoch
         w = mf * max(0.0, 1.0 + dt / 5.0)
-        return np.sqrt((interpolation_shape(decimal_year) * tab["sigma_interp_nT"]) ** 2
-                       + (w * tab["sigma_mf_nT"]) ** 2)
-    return np.sqrt((mf * tab["sigma_mf_nT"]) ** 2 + (tab["sigma_sv_nT_yr"] * dt) ** 2)
+        var = ((interpolation_shape(decimal_year) * tab["sigma_interp_nT"]) ** 2
+               + (w * tab["sigma_mf_nT"]) ** 2)
+    else:
+        var = (mf * tab["sigma_mf_nT"]) ** 2 + (tab["sigma_sv_nT_yr"] * dt) ** 2
+    return np.asarray(np.sqrt(var + omission_sigma_nT(model, decimal_year) ** 2), dtype=np.float64)
+
+
+def carried_degrees(g: FloatArray, h: FloatArray) -> NDArray[np.bool_]:
+    """(NMAX + 1,) whether a model ``g``, ``h`` carries degree n (any nonzero coefficient; index 0 False).
+    The vendored files hold every generation to degree 13; the models before 2000 stop at degree 10
+    and hold zeros above."""
+    out = np.zeros(NMAX + 1, dtype=bool)
+    for n in range(1, min(NMAX + 1, g.shape[0])):
+        out[n] = bool(np.any(g[n, : n + 1]) or np.any(h[n, 1 : n + 1]))
+    return out
+
+
+def omission_sigma_nT(model: str, decimal_year: float) -> FloatArray:
+    """σ per coefficient of the degrees field model ``model`` leaves out at ``decimal_year``, nT (NMAX + 1,):
+    a degree the model does not carry is missing whole, so its error is the field's own RMS coefficient
+    of that degree (the mean square over the generations that carry it, at their newest main-field
+    epochs: ``degree_error_table()["field_rms_nT"]``); 0 for the degrees it carries.  IGRF8 to IGRF3 stop at
+    degree 10: at 400 km their degrees 11–13 miss 1.7, 0.96 and 0.64 nT per coefficient."""
+    from hil.geomag.shc import load_generation
+
+    g, h = load_generation(model).coefficients(float(decimal_year), max_extrapolation_yr=math.inf)
+    missing = ~carried_degrees(g, h)
+    missing[0] = False
+    return np.where(missing, degree_error_table()["field_rms_nT"], 0.0)
 
 
 def interpolation_shape(decimal_year: float) -> float:
