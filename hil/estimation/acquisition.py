@@ -17,7 +17,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hil.errors import EstimationError
-from hil.estimation.batch import BatchSample, BatchSolution, batch_fit
+from hil.estimation.batch import BatchSample, BatchSolution, batch_fit, thinned
+from hil.estimation.compiled_batch import BatchArrays
 from hil.estimation.gating import REASON_STEP, GateConfig
 from hil.estimation.lock import LockMonitor, physically_possible
 from hil.estimation.ukf import FilterState
@@ -226,13 +227,15 @@ class ModeController:
         sigma0 = math.sqrt(float(np.asarray(st.P)[0, 0]))
         cons = self._consider_sigma()
         scale = self._batch_covariance_scale()
-        sol = batch_fit(self.bundle.process, self.layout, samples, st.t_s, np.asarray(st.x), np.asarray(st.P),
-                        consider_sigma_nT=cons, covariance_scale=scale)
+        process = self.bundle.process
+        arrays = BatchArrays.build(process, thinned(samples), st.t_s)  # the arc's environment, once
+        sol = batch_fit(process, self.layout, samples, st.t_s, np.asarray(st.x), np.asarray(st.P),
+                        consider_sigma_nT=cons, covariance_scale=scale, arrays=arrays)
         if sol.chi2_dof > self.fs.acquisition_chi2_max and sigma0 >= MULTI_START_MIN_SIGMA_M:
             # the prior's basin did not explain the data: start also from ± σ/2 along and across the track
-            sol = batch_fit(self.bundle.process, self.layout, samples, st.t_s, np.asarray(st.x),
-                            np.asarray(st.P), start_sigma_m=0.5 * sigma0, consider_sigma_nT=cons,
-                            covariance_scale=scale)
+            sol = batch_fit(process, self.layout, samples, st.t_s, np.asarray(st.x), np.asarray(st.P),
+                            start_sigma_m=0.5 * sigma0, consider_sigma_nT=cons, covariance_scale=scale,
+                            arrays=arrays)
         self.last_batch = sol
         if sol.chi2_dof <= self.fs.acquisition_chi2_max:
             self._handover(sol, [s.t_s for s in samples])

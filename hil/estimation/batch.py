@@ -12,9 +12,13 @@ filter has them, the magnetometer biases; B* and every other state held at their
 
 with Levenberg–Marquardt, where φ is the filter's own process model without noise and h its measurement
 model (so the hand-over is exactly to the filter's models).  The Jacobian is by forward differences, and
-every start and every difference column is propagated *together* through one call of the compiled RK4
-kernel per sample (:meth:`~hil.estimation.orbit_process.OrbitProcessModel.propagate`), never a Python loop
-over states.
+every start and every difference column is evaluated *together*, never in a Python loop over states:
+with the orbit filter's own models by one compiled kernel over the whole arc
+(:mod:`hil.estimation.compiled_batch`: the state-independent environment at the sample times gathered
+once per fit and shared by every iteration and arc stage), otherwise by the reference, one compiled RK4
+call of the process model per sample
+(:meth:`~hil.estimation.orbit_process.OrbitProcessModel.propagate`) and the measurement model's
+``predict``.  The two agree to rounding.
 
 The arc is lengthened in stages (:data:`ARC_FRACTIONS` of the arc): a short arc's cost is nearly quadratic
 even from a large error, and each stage starts from the previous solution, so the long arc — which fixes
@@ -35,9 +39,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from hil.estimation.compiled_batch import BatchArrays
 from hil.physics.orbits import rsw_matrix
 
-__all__ = ["ARC_FRACTIONS", "MAX_SAMPLES", "BatchSample", "BatchSolution", "batch_fit"]
+__all__ = ["ARC_FRACTIONS", "MAX_SAMPLES", "BatchSample", "BatchSolution", "batch_fit", "thinned"]
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -98,8 +103,15 @@ def _steps(layout: Any) -> FloatArray:
     return np.asarray([_STEP_R_M] * 3 + [_STEP_V_M_S] * 3 + [_STEP_BIAS_NT] * n_b, dtype=np.float64)
 
 
-def _residuals(process: Any, t0_s: float, X0: FloatArray, samples: Sequence[BatchSample]) -> FloatArray:
-    """Whitened residuals (N, K·m) of every state of ``X0`` (N, n) over ``samples``; non-finite → 1e6."""
+def _residuals(process: Any, t0_s: float, X0: FloatArray, samples: Sequence[BatchSample],
+               arrays: BatchArrays | None = None) -> FloatArray:
+    """Whitened residuals (N, K·m) of every state of ``X0`` (N, n) over ``samples``; non-finite → 1e6.
+
+    With ``arrays`` (the :class:`~hil.estimation.compiled_batch.BatchArrays` of an arc whose first K
+    samples are ``samples``) by its compiled kernel; otherwise the reference: sample by sample, one
+    propagation of all states and one measurement prediction each."""
+    if arrays is not None:
+        return arrays.residuals(X0, len(samples))
     n_states = X0.shape[0]
     w = np.zeros((n_states, process.layout.q))
     X = X0
@@ -118,15 +130,17 @@ def _residuals(process: Any, t0_s: float, X0: FloatArray, samples: Sequence[Batc
 
 def _consider_covariance(process: Any, layout: Any, samples: Sequence[BatchSample], t0_s: float, x0: Any,
                          pidx: NDArray[np.int64], r0: FloatArray, J: FloatArray, A_inv: FloatArray,
-                         sigma_c: FloatArray, P0: FloatArray, covariance_scale: float = 1.0) -> None:
+                         sigma_c: FloatArray, P0: FloatArray, covariance_scale: float = 1.0,
+                         arrays: BatchArrays | None = None) -> None:
     """Fill ``P0``'s fitted and consider blocks with the consider covariance at the solution ``x0``, whose
     whitened residuals ``r0``, their derivatives ``J`` by the fitted parameters and ``A_inv`` the fit
-    already holds (:func:`batch_fit`); only the consider columns J_c are differenced here."""
+    already holds (:func:`batch_fit`); only the consider columns J_c are differenced here (by the
+    compiled ``arrays`` of ``samples`` when given)."""
     c = layout.consider
     cidx = np.arange(c.start, c.stop)
     X = np.repeat(x0[None, :], cidx.size, axis=0)
     X[np.arange(cidx.size), cidx] += _STEP_CONSIDER_NT
-    Jc = (_residuals(process, t0_s, X, samples) - r0[None, :]) / _STEP_CONSIDER_NT
+    Jc = (_residuals(process, t0_s, X, samples, arrays) - r0[None, :]) / _STEP_CONSIDER_NT
     S = -A_inv @ (J @ Jc.T)
     Pcc = np.diag(sigma_c**2)
     P0[np.ix_(pidx, pidx)] = A_inv * covariance_scale + S @ Pcc @ S.T
@@ -138,7 +152,8 @@ def _consider_covariance(process: Any, layout: Any, samples: Sequence[BatchSampl
 def batch_fit(process: Any, layout: Any, samples: Sequence[BatchSample], t0_s: float, x_prior: FloatArray,
               P_prior: FloatArray, *, start_sigma_m: float = 0.0, max_iter: int = 12,
               max_samples: int = MAX_SAMPLES, consider_sigma_nT: FloatArray | None = None,
-              covariance_scale: float = 1.0) -> BatchSolution:
+              covariance_scale: float = 1.0, compiled: bool = True,
+              arrays: BatchArrays | None = None) -> BatchSolution:
     """Fit ``x(t0_s)`` to ``samples`` (sorted by time, all ≥ ``t0_s``); see the module docstring.
 
     ``x_prior`` (n,), ``P_prior`` (n, n): the a-priori state at ``t0_s`` and its covariance (its
@@ -151,12 +166,14 @@ def batch_fit(process: Any, layout: Any, samples: Sequence[BatchSample], t0_s: f
     them (J, J_c: the whitened residuals' derivatives by the fitted and the consider parameters).
     ``covariance_scale``: factor on the data part A⁻¹ of the covariance (the samples' noise taken as
     larger for the covariance than for the fit and its χ²: correlated errors).
+    ``compiled``: the residuals by the compiled kernel of :mod:`hil.estimation.compiled_batch` where it
+    applies (the same to rounding); False: the per-sample reference everywhere.  ``arrays``: the
+    :class:`~hil.estimation.compiled_batch.BatchArrays` of an earlier fit of the same samples (of
+    :func:`thinned` ``samples``, from ``t0_s``), used instead of building them again when they serve.
     """
     if not samples:
         raise ValueError("batch_fit needs at least one sample")
-    if len(samples) > max_samples:
-        keep = np.unique(np.linspace(0, len(samples) - 1, max_samples).round().astype(int))
-        samples = [samples[i] for i in keep]
+    samples = thinned(samples, max_samples)
     pidx = _parameter_index(layout)
     p = pidx.size
     steps = _steps(layout)
@@ -169,11 +186,18 @@ def batch_fit(process: Any, layout: Any, samples: Sequence[BatchSample], t0_s: f
     iterations = 0
     times = np.array([s.t_s for s in samples])
     span = max(times[-1] - t0_s, 1e-9)
+    if not compiled:
+        arrays = None
+    elif arrays is None or not arrays.serves(process, samples, t0_s):
+        arrays = BatchArrays.build(process, samples, t0_s)
     lm = _Levenberg(xs, Pp_inv, x_prior[pidx], np.sqrt(np.diag(Pp)), steps)
     for frac in ARC_FRACTIONS:
-        arc = [s for s, t in zip(samples, times, strict=True) if t - t0_s <= frac * span + 1e-9]
+        in_arc = times - t0_s <= frac * span + 1e-9
+        arc = [s for s, inside in zip(samples, in_arc.tolist(), strict=True) if inside]
         if len(arc) < 3:
             continue
+        # the compiled arrays serve an arc that is a prefix of the samples (sorted samples: every stage)
+        arc_arrays = arrays if bool(in_arc[:len(arc)].all()) else None
         xs = lm.new_arc()
         for _ in range(max_iter):
             iterations += 1
@@ -181,7 +205,7 @@ def batch_fit(process: Any, layout: Any, samples: Sequence[BatchSample], t0_s: f
             X = np.repeat(xs, 1 + p, axis=0)
             for k in range(n_start):
                 X[k * (1 + p) + 1 + np.arange(p), pidx] += steps
-            res = _residuals(process, t0_s, X, arc)
+            res = _residuals(process, t0_s, X, arc, arc_arrays)
             m_total = res.shape[1]
             done = True
             for k in range(n_start):
@@ -191,7 +215,15 @@ def batch_fit(process: Any, layout: Any, samples: Sequence[BatchSample], t0_s: f
             if done:
                 break
     return _solution(process, layout, samples, t0_s, x_prior, P_prior, Pp_inv, pidx, lm, m_total, iterations,
-                     consider_sigma_nT, covariance_scale)
+                     consider_sigma_nT, covariance_scale, arrays)
+
+
+def thinned(samples: Sequence[BatchSample], max_samples: int = MAX_SAMPLES) -> Sequence[BatchSample]:
+    """``samples`` thinned evenly to at most ``max_samples`` (the first and the last kept), or themselves."""
+    if len(samples) <= max_samples:
+        return samples
+    keep = np.unique(np.linspace(0, len(samples) - 1, max_samples).round().astype(int))
+    return [samples[i] for i in keep]
 
 
 def _starting_points(x_prior: FloatArray, start_sigma_m: float) -> FloatArray:
@@ -268,7 +300,7 @@ class _Levenberg:
 def _solution(process: Any, layout: Any, samples: Sequence[BatchSample], t0_s: float, x_prior: FloatArray,
               P_prior: FloatArray, Pp_inv: FloatArray, pidx: IntArray, lm: _Levenberg, m_total: int,
               iterations: int, consider_sigma_nT: FloatArray | None,
-              covariance_scale: float) -> BatchSolution:
+              covariance_scale: float, arrays: BatchArrays | None = None) -> BatchSolution:
     """The best start's fit: state, covariance (with the consider parameters' effect), χ²/dof, RMS."""
     cost = lm.best_cost
     p = pidx.size
@@ -291,6 +323,6 @@ def _solution(process: Any, layout: Any, samples: Sequence[BatchSample], t0_s: f
     r_at, J_at = lm.r_best[best], lm.J_best[best]
     if consider_sigma_nT is not None and nc and r_at is not None and J_at is not None:
         _consider_covariance(process, layout, samples, t0_s, x0, pidx, r_at, J_at, A_inv,
-                             np.asarray(consider_sigma_nT, dtype=np.float64), P0, covariance_scale)
+                             np.asarray(consider_sigma_nT, dtype=np.float64), P0, covariance_scale, arrays)
     return BatchSolution(float(t0_s), x0, P0, float(chi2_dof), float(rms), len(samples), iterations, best,
                          tuple(float(c) for c in cost))
