@@ -179,3 +179,21 @@ def test_other_models_use_the_reference(scenario: Scenario, raw: list[tuple[floa
     assert BatchArrays.build(b.process, mixed, 0.0) is None
     sol = batch_fit(b.process, b.layout, own, 0.0, b.x0, b.P0, max_iter=2)
     assert np.isfinite(sol.x0).all()
+
+
+def test_the_arrays_of_a_fit_serve_a_refit_of_the_same_samples(scenario: Scenario,
+                                                               raw: list[tuple[float, Any, Any]]) -> None:
+    """The acquisition's multi-start retry reuses the first fit's arrays: the same result bit for bit;
+    arrays of other samples or another epoch are not used."""
+    b, samples = _bundle_samples(scenario, raw[:40])
+    arrays = BatchArrays.build(b.process, samples, 0.0)
+    assert arrays is not None and arrays.serves(b.process, samples, 0.0)
+    assert not arrays.serves(b.process, samples[:-1], 0.0) and not arrays.serves(b.process, samples, 12.0)
+    assert not arrays.serves(b.process, [*samples[:-1], replace(samples[-1])], 0.0)
+    plain = batch_fit(b.process, b.layout, samples, 0.0, b.x0, b.P0, max_iter=3)
+    reused = batch_fit(b.process, b.layout, samples, 0.0, b.x0, b.P0, max_iter=3, arrays=arrays)
+    other = BatchArrays.build(b.process, samples[:30], 0.0)
+    rebuilt = batch_fit(b.process, b.layout, samples, 0.0, b.x0, b.P0, max_iter=3, arrays=other)
+    for sol in (reused, rebuilt):
+        assert np.array_equal(sol.x0, plain.x0) and np.array_equal(sol.P0, plain.P0)
+        assert sol.costs == plain.costs and sol.iterations == plain.iterations
