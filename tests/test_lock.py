@@ -203,12 +203,12 @@ def test_a_300_km_jump_is_detected_reacquired_and_the_mode_is_on_the_bus(recordi
 
     sc = load_scenario(recording / "scenario.toml")
     ep = f"tcp/127.0.0.1:{_free_port()}"
-    got: list[str] = []
+    got: list[tuple[int, str]] = []
     lock = threading.Lock()
 
     def on_state(rec: dict[str, Any]) -> None:
         with lock:
-            got.append(rec["mode"])
+            got.append((int(rec["pub"]["seq"]), rec["mode"]))
 
     zs = ZenohSink(zenoh_config(listen=[ep]), sc.name)
     watcher = ZenohWatcher(zenoh_config(connect=[ep], role="watch"), sc.name, on_state=on_state)
@@ -233,10 +233,13 @@ def test_a_300_km_jump_is_detected_reacquired_and_the_mode_is_on_the_bus(recordi
                 jumped_at = len(track.mode)
         pipe.close()
         deadline = time.monotonic() + 10.0
-        while time.monotonic() < deadline:
+        seen, quiet_since = -1, time.monotonic()
+        while time.monotonic() < deadline and time.monotonic() - quiet_since < 2.0:
             with lock:
-                if len(got) >= len(track.mode):
+                if got and got[-1][0] == len(track.mode) - 1:
                     break
+                if len(got) != seen:
+                    seen, quiet_since = len(got), time.monotonic()
             time.sleep(0.05)
     finally:
         watcher.close()
@@ -252,9 +255,15 @@ def test_a_300_km_jump_is_detected_reacquired_and_the_mode_is_on_the_bus(recordi
     after = modes[lost[0] + 1:]
     assert after[0] == "reacquiring" and after[-1] == "tracking"
     assert np.all(np.array(track.rss_km[-60:]) < 5.0), track.rss_km[-60:]
-    # every state reached the subscriber with its mode, in order
+    # the states reached the subscriber with their modes, in order.  The publisher drops rather than
+    # blocks the estimator (congestion control DROP, hil.io.zenoh_io): on a CPU-starved machine a few
+    # of a replay's states at full speed may be lost, which the subscriber sees as seq gaps
     with lock:
-        assert got == modes
+        seqs = [q for q, _ in got]
+        assert seqs == sorted(set(seqs)) and seqs and seqs[-1] < len(modes)
+        assert all(m == modes[q] for q, m in got)
+        assert len(got) >= 0.99 * len(modes), (len(got), len(modes))
+        assert {"lost", "reacquiring", "tracking"} <= {m for _, m in got}
     # /health carried the loss as an event and counts the modes
     ev = [h for h in track.health if h.event == "lost"]
     assert len(ev) == 1 and ev[0].mode == "reacquiring"
