@@ -14,10 +14,14 @@ kernel call on arrays, with no per-step small-array numpy work between them.
   (:mod:`hil.estimation.compiled_ukf` for the details, among them the exact reuse of the centre
   point's integration).
 * **UKF update** (:func:`~hil.estimation.compiled_ukf.ukf_update_kernel`): redrawn sigma points, |B|
-  (or B) of the IGRF synthesis plus the field-model corrections (the sparse unit-coefficient entries
-  and the rotation's synthesis of :class:`~hil.estimation.field_measurement.CorrectionTables`,
-  contracted with the same solid harmonics), bias and ring current at every point,
-  ``ŷ, P_yy, P_xy`` (eqs. 9–11).
+  (or B) of the IGRF synthesis (once per distinct position) plus the field-model corrections (the
+  sparse unit-coefficient entries and the rotation's synthesis of
+  :class:`~hil.estimation.field_measurement.CorrectionTables`, contracted with the same solid
+  harmonics), bias and ring current at every point, ``ŷ, P_yy, P_xy`` (eqs. 9–11).  A scalar
+  measurement runs the whole update up to the gate in one call
+  (:func:`~hil.estimation.compiled_ukf.ukf_scalar_update_kernel`: the moments, ν, S, the NIS, the gain
+  and the posterior as if accepted); the gate, the step detector and the state constraint then decide
+  in Python as for the reference.
 * **EKF predict** (:func:`~hil.estimation.compiled_ekf.ekf_predict_kernel`): state and variational
   equations by the same RK4, Φ and Γ assembled, ``P̄ = Φ P Φᵀ + Γ Q Γᵀ``, ``C = P Φᵀ``, Cholesky.
   **EKF update** (:func:`~hil.estimation.compiled_ekf.ekf_measurement_kernel`): ``h``, ``H`` (analytic
@@ -62,9 +66,10 @@ from hil.estimation.compiled_stages import CompiledProcess, StageArrays
 from hil.estimation.ekf import ExtendedKalmanFilter
 from hil.estimation.field_measurement import CorrectionTables, FieldMeasurementModel
 from hil.estimation.gated_filter import GatedFilter
+from hil.estimation.gating import REASON_NONFINITE_PREDICTION, REASON_S_NOT_PD
 from hil.estimation.orbit_process import OrbitProcessModel
 from hil.estimation.sigma_points import RepairRecord, robust_cholesky
-from hil.estimation.ukf import FilterState, PredictRecord, UnscentedKalmanFilter
+from hil.estimation.ukf import FilterState, PredictRecord, UnscentedKalmanFilter, UpdateResult
 
 __all__ = ["IMPLEMENTATIONS", "CompiledEKF", "CompiledUKF", "StageArrays"]
 
@@ -156,6 +161,14 @@ class CompiledUKF(_CompiledSteps, UnscentedKalmanFilter):
     kernels leave to the reference (module docstring), the reference methods run.
     """
 
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        #: Scratch of the scalar update kernel: P_xy (n, 1), P_yy (1, 1), the NIS pair (2,).
+        self._scratch: tuple[FloatArray, FloatArray, FloatArray] | None = None
+        #: Scratch of the prediction kernel with redrawn updates: the propagated points, the noise root.
+        self._predict_scratch: tuple[FloatArray, FloatArray] | None = None
+        self._entries: tuple[CorrectionTables, NDArray[np.int64], FloatArray] | None = None
+        super().__init__(*args, **kwargs)
+
     # -------------------------------------------------------------- predict
     def _predict_compiled(self, cp: CompiledProcess, t0: float, t1: float) -> PredictRecord | None:
         x = self._x
@@ -164,10 +177,15 @@ class CompiledUKF(_CompiledSteps, UnscentedKalmanFilter):
         q = sq_in.shape[0]
         L = n + q
         wts = self.weights(L)
-        X1 = np.empty((2 * L + 1, n))
+        if self.sigma_update == "reuse":  # the points stay with the prediction (_pending)
+            X1, sq = np.empty((2 * L + 1, n)), np.empty((q, q))
+        else:
+            scr = self._predict_scratch
+            if scr is None or scr[0].shape != (2 * L + 1, n) or scr[1].shape != (q, q):
+                scr = self._predict_scratch = (np.empty((2 * L + 1, n)), np.empty((q, q)))
+            X1, sq = scr
         x1, P1, C, chol = _step_outputs(n)
-        sq = np.empty((q, q))
-        args = (x, self._chol, sq_in, cp.rsw, cp.rsw_var, wts.gamma, float(wts.wm[0]), float(wts.wc[0]),
+        args = (x, self._chol, sq_in, cp.rsw, cp.rsw_var, wts.gamma, wts.wm0, wts.wc0,
                 wts.w, *cp.kernel_args(t0, t1), X1, x1, P1, C, chol, sq)
         status = compiled_ukf.ukf_predict_kernel(*args)
         if status == compiled_ukf.STATUS_Q_SINGULAR:
@@ -193,11 +211,75 @@ class CompiledUKF(_CompiledSteps, UnscentedKalmanFilter):
         y_pred = np.empty(m)
         Pyy = np.empty((m, m))
         Pxy = np.empty((n, m))
-        compiled_ukf.ukf_update_kernel(x, self._chol, wts.gamma, float(wts.wm[0]), float(wts.wc[0]), wts.w, M,
+        compiled_ukf.ukf_update_kernel(x, self._chol, wts.gamma, wts.wm0, wts.wc0, wts.w, M,
                                        _body_from_itrf(A, M), cb, model.igrf.nmax, i_bias, n_obs, i_ext, axis,
                                        qi, vector, tab.start, tab.entries(), tab.cb_rot, tab.i_rot, y_pred,
                                        Pyy, Pxy)
         return y_pred, Pyy, Pxy, None, "redrawn"
+
+    def _update_checked(self, y: FloatArray, R: FloatArray, model: Any, t_s: float, m: int) -> UpdateResult:
+        """A scalar measurement of the orbit filter's own model: one kernel call up to the gate
+        (:func:`~hil.estimation.compiled_ukf.ukf_scalar_update_kernel`), then the gate, the step detector and
+        the state as :meth:`~hil.estimation.gated_filter.GatedFilter._finish_update` does them; else that."""
+        cons = self.consider
+        inputs = (model.kernel_inputs(t_s, False)
+                  if (m == 1 and self._pending is None and isinstance(model, FieldMeasurementModel)
+                      and model.m == 1 and (cons is None or cons.step in (None, 1)))
+                  else None)
+        if inputs is None or inputs[9]:
+            return super()._update_checked(y, R, model, t_s, m)
+        M, A, cb, _, i_bias, n_obs, i_ext, axis, qi, _, tab = inputs
+        if tab is None:
+            tab = _no_corrections(model.igrf.nmax)
+        x = self._x
+        n = x.shape[0]
+        scr = self._scratch
+        if scr is None or scr[0].shape[0] != n:
+            scr = self._scratch = (np.empty((n, 1)), np.empty((1, 1)), np.empty(2))
+        Pxy, Pyy, out = scr
+        i_cons = n_cons = 0
+        if cons is not None:
+            i_cons, stop, _ = cons.indices(n)
+            n_cons = max(0, stop - i_cons)
+        wts = self.weights(n)
+        weighted = self._scale != 1.0 or self._p != 0.0
+        y_pred = np.empty(1)
+        nu = np.empty(1)
+        S_nom = np.empty((1, 1))
+        S = np.empty((1, 1)) if weighted else S_nom
+        K = np.empty((n, 1))
+        x1, P1, _, chol = _step_outputs(n)
+        ent_idx, ent_v = self._packed_entries(tab)
+        status = compiled_ukf.ukf_scalar_update_kernel(
+            x, self._P, self._chol, wts.gamma, wts.wm0, wts.wc0, wts.w, M, _EYE3 if A is None else A,
+            A is not None, cb, model.igrf.nmax, i_bias, n_obs, i_ext, axis, qi, tab.start, ent_idx, ent_v,
+            tab.cb_rot, tab.i_rot, float(y[0]), float(R[0, 0]), self._scale, self._p, cons is not None,
+            i_cons, n_cons, Pyy, Pxy, y_pred, nu, S_nom, S, K, x1, P1, chol, out)
+        if status == compiled_ukf.STEP_NONFINITE:
+            return self._reject_early(REASON_NONFINITE_PREDICTION, 1, y, y_pred, label="redrawn")
+        if status == compiled_ukf.STEP_S_NOT_PD:
+            return self._reject_early(REASON_S_NOT_PD, 1, y, y_pred, S, S_nom, "redrawn")
+        nis, nis_nom = out.tolist()
+        dec, reason = self._gate_decision(nis, 1, nu, float(S[0, 0]))
+        if reason is not None:
+            return UpdateResult(self._t, False, reason, nis, dec.threshold, 1, nu, y_pred, S, S_nom, nis_nom,
+                                None, (), "redrawn")
+        rep = None
+        if status == compiled_ukf.STEP_NOT_PD:
+            x1, P1, chol, rep = self._kernel_posterior(False, x1, P1, chol)
+        constrained = self._commit(x1, P1, chol)
+        return UpdateResult(self._t, True, dec.reason, nis, dec.threshold, 1, nu, y_pred, S, S_nom, nis_nom,
+                            K, () if rep is None else (rep,), "redrawn", constrained)
+
+    def _packed_entries(self, tab: CorrectionTables) -> tuple[NDArray[np.int64], FloatArray]:
+        """The unit-coefficient entries ``(k, j, i, n, m)`` (5, E) and ``v`` (E,) of ``tab``, packed once
+        per table (:func:`~hil.estimation.compiled_ukf.ukf_scalar_update_kernel`'s arguments)."""
+        packed = self._entries
+        if packed is None or packed[0] is not tab:
+            k, j, i, nn, mm, v = tab.entries()
+            packed = self._entries = (tab, np.ascontiguousarray(np.stack((k, j, i, nn, mm)), dtype=np.int64),
+                                      np.ascontiguousarray(v, dtype=np.float64))
+        return packed[1], packed[2]
 
     def _posterior(self, K: FloatArray, S: FloatArray, Pxy: FloatArray, Pyy: FloatArray, H: FloatArray | None,
                    nu: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, RepairRecord | None]:

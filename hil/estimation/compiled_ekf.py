@@ -54,15 +54,16 @@ def add_product(T, A, B):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def ekf_predict_kernel(x, P, Qw, lay, phi_ext, gam_ext, nsub, h, ms, suns, moons, grav, hp, fp, ip, x1, P1, C,
-                       L1):  # pragma: no cover - compiled
+def ekf_predict_kernel(x, P, Qw, lay, phi_ext, gam_ext, nsub, h, j_st, ms_all, suns_all, moons_all, grav, hp,
+                       fp, ip, x1, P1, C, L1):  # pragma: no cover - compiled
     """``x̄ = F(x, 0)``; Φ, Γ by the variational RK4; ``C = P Φᵀ``; ``P̄ = Φ C + Γ Q Γᵀ`` (symmetrised),
-    its Cholesky factor."""
+    its Cholesky factor.  The stage geometry is row ``j_st`` of ``ms_all``, ``suns_all``, ``moons_all``
+    (:meth:`hil.estimation.compiled_stages.StageArrays.get_block`)."""
     nd, has_b, i_bias, n_bias, _, j_wbias, i_ext, n_ext, j_wext, _, _ = lay
     n = x.shape[0]
     q = Qw.shape[0]
     qd = 3 + (1 if has_b else 0)
-    y1, z = rk4_stm(x, nd, has_b, nsub, h, ms, suns, moons, grav, hp, fp, ip)
+    y1, z = rk4_stm(x, nd, has_b, nsub, h, ms_all[j_st], suns_all[j_st], moons_all[j_st], grav, hp, fp, ip)
     Phi = np.zeros((n, n))
     for i in range(n):
         Phi[i, i] = 1.0

@@ -45,16 +45,25 @@ class StageArrays:
     def __init__(self, process: OrbitProcessModel, ahead: int = 100) -> None:
         self.process = process
         self.ahead = max(1, int(ahead))
-        self._d: dict[tuple[int, int, int], tuple[FloatArray, FloatArray, FloatArray]] = {}
+        #: (µs key of t₀, of t₁, nsub) → (the block of a fill: ms, suns, moons by prediction; the row)
+        self._d: dict[tuple[int, int, int], tuple[tuple[FloatArray, FloatArray, FloatArray], int]] = {}
 
     def get(self, t0_s: float, t1_s: float) -> tuple[int, float, FloatArray, FloatArray, FloatArray]:
+        nsub, h, (ms, suns, moons), j = self.get_block(t0_s, t1_s)
+        return nsub, h, ms[j], suns[j], moons[j]
+
+    def get_block(self, t0_s: float, t1_s: float
+                  ) -> tuple[int, float, tuple[FloatArray, FloatArray, FloatArray], int]:
+        """``(nsub, h, (ms, suns, moons), j)``: :meth:`get`'s geometry as row ``j`` of the arrays
+        ``ms`` (J, K, 3, 3), ``suns``, ``moons`` (J, K, 3) of the fill that holds it (C-contiguous, so
+        every row is)."""
         nsub, h = rk4_substeps(t0_s, t1_s, self.process.step_s)
         key = (EnvironmentCache.key(t0_s), EnvironmentCache.key(t1_s), nsub)
         hit = self._d.get(key)
         if hit is None:
             self._fill(t0_s, t1_s, nsub, h)
             hit = self._d[key]
-        return nsub, h, hit[0], hit[1], hit[2]
+        return nsub, h, hit[0], hit[1]
 
     def _fill(self, t0: float, t1: float, nsub: int, h: float) -> None:
         span = t1 - t0
@@ -68,13 +77,14 @@ class StageArrays:
         stages = t0s[:, None] + (0.5 * h) * np.arange(K, dtype=np.float64)[None, :]
         stages[:, -1] = t1s
         se = self.process.env_cache.lookup(stages.reshape(-1), fresh=False)
-        ms = se.m_j2000_to_itrf.reshape(ahead, K, 3, 3)
-        suns = se.sun_j2000_m.reshape(ahead, K, 3)
-        moons = se.moon_j2000_m.reshape(ahead, K, 3)
-        for i, (a, b) in enumerate(zip(t0s.tolist(), t1s.tolist(), strict=True)):
-            self._d[(EnvironmentCache.key(a), EnvironmentCache.key(b), nsub)] = (
-                np.ascontiguousarray(ms[i]), np.ascontiguousarray(suns[i]), np.ascontiguousarray(moons[i]))
+        block = (np.ascontiguousarray(se.m_j2000_to_itrf.reshape(ahead, K, 3, 3)),
+                 np.ascontiguousarray(se.sun_j2000_m.reshape(ahead, K, 3)),
+                 np.ascontiguousarray(se.moon_j2000_m.reshape(ahead, K, 3)))
         d = self._d
+        k0s = EnvironmentCache.keys(t0s).tolist()
+        k1s = EnvironmentCache.keys(t1s).tolist()
+        for i, (a, b) in enumerate(zip(k0s, k1s, strict=True)):
+            d[(a, b, nsub)] = (block, i)
         while len(d) > 4 * self.ahead:  # the oldest first (insertion order)
             del d[next(iter(d))]
 
@@ -101,8 +111,9 @@ class CompiledProcess:
         self.sq_base = np.diag(np.sqrt(np.diagonal(proc.base_noise_cov)))
 
     def kernel_args(self, t0_s: float, t1_s: float) -> tuple[Any, ...]:
-        """``(layout, φ, γ, nsub, h, ms, suns, moons, grav, hp, fp, ip)`` of the prediction t₀ → t₁ (s):
-        the arguments the prediction kernels take after their state and noise."""
-        nsub, h, ms, suns, moons = self.stages.get(t0_s, t1_s)
+        """``(layout, φ, γ, nsub, h, j, ms, suns, moons, grav, hp, fp, ip)`` of the prediction t₀ → t₁ (s):
+        the arguments the prediction kernels take after their state and noise; the stage geometry is row
+        ``j`` of ``ms``, ``suns``, ``moons`` (:meth:`StageArrays.get_block`)."""
+        nsub, h, (ms, suns, moons), j = self.stages.get_block(t0_s, t1_s)
         phi, gam = self.proc.external_transition(t0_s, t1_s) if self.n_ext else (0.0, 0.0)
-        return (self.layout, phi, gam, nsub, h, ms, suns, moons, *self.proc.force_args)
+        return (self.layout, phi, gam, nsub, h, j, ms, suns, moons, *self.proc.force_args)

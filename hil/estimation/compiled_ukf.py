@@ -28,6 +28,7 @@ import numpy as np
 from numba import njit
 
 from hil.estimation.compiled_common import (
+    body_from_itrf_kernel,
     chol_cross_cov,
     cholesky_lower,
     deviations,
@@ -46,17 +47,26 @@ __all__ = [
     "STATUS_NOT_PD",
     "STATUS_OK",
     "STATUS_Q_SINGULAR",
+    "STEP_NONFINITE",
+    "STEP_NOT_PD",
+    "STEP_OK",
+    "STEP_S_NOT_PD",
     "draw_points",
     "field_points",
     "rsw_noise_sqrt",
     "ukf_posterior_kernel",
     "ukf_predict_kernel",
+    "ukf_scalar_update_kernel",
     "ukf_update_kernel",
 ]
 
 #: Status of :func:`ukf_predict_kernel`: done; P̄ not positive definite (the reference repair decides);
 #: the RSW noise covariance singular (the reference prediction decides).
 STATUS_OK, STATUS_NOT_PD, STATUS_Q_SINGULAR = 0, 1, 2
+
+#: Status of :func:`ukf_scalar_update_kernel`: posterior done; posterior not positive definite (the
+#: reference repair decides); ŷ, P_yy or P_xy not finite; S not positive.
+STEP_OK, STEP_NOT_PD, STEP_NONFINITE, STEP_S_NOT_PD = 0, 1, 2, 3
 
 
 @njit(cache=True)
@@ -172,10 +182,12 @@ def propagate_points(chi_x, chi_w, lay, phi_ext, gam_ext, nsub, h, ms, suns, moo
 
 @njit(cache=True)
 def ukf_predict_kernel(x, chol, sq_in, use_rsw, rsw_var, gamma, wm0, wc0, w, lay, phi_ext, gam_ext, nsub, h,
-                       ms, suns, moons, grav, hp, fp, ip, X1, x1, P1, C, L1,
+                       j_st, ms_all, suns_all, moons_all, grav, hp, fp, ip, X1, x1, P1, C, L1,
                        sq):  # pragma: no cover - compiled
     """One UKF prediction (module docstring).  Outputs: propagated points ``X1`` (N, n), mean ``x1``,
     symmetrised ``P1``, cross-covariance ``C``, ``L1`` (Cholesky of P1), ``sq`` (the noise root used).
+    The stage geometry is row ``j_st`` of ``ms_all``, ``suns_all``, ``moons_all``
+    (:meth:`hil.estimation.compiled_stages.StageArrays.get_block`).
 
     Returns a status: :data:`STATUS_OK`, :data:`STATUS_NOT_PD` (P1 needs the reference repair) or
     :data:`STATUS_Q_SINGULAR`.
@@ -199,7 +211,8 @@ def ukf_predict_kernel(x, chol, sq_in, use_rsw, rsw_var, gamma, wm0, wc0, w, lay
             d = gamma * sq[i, j]
             chi_w[n + 1 + j, i] = d
             chi_w[L + n + 1 + j, i] = -d
-    propagate_points(chi_x, chi_w, lay, phi_ext, gam_ext, nsub, h, ms, suns, moons, grav, hp, fp, ip, X1)
+    propagate_points(chi_x, chi_w, lay, phi_ext, gam_ext, nsub, h, ms_all[j_st], suns_all[j_st],
+                     moons_all[j_st], grav, hp, fp, ip, X1)
     # moments, eqs. (7)–(8); C = Σ W^(c) (χ^x − x)(χ₁ − x̄)ᵀ = (w γ) chol (D₊ − D₋)
     weighted_mean(X1, wm0, w, x1)
     D = np.empty((N, n))
@@ -259,11 +272,12 @@ def field_points(ri, cb, nmax, V, W, B):  # pragma: no cover - compiled
 
 
 @njit(cache=True, inline="always")
-def add_corrections_points(Xs, V, W, i_corr, ent, cb_rot, i_rot, nmax, B):  # pragma: no cover - compiled
-    """``B`` (3, N) += Σ_k c_k B_k + ψ B_ψ at the N points whose solid harmonics are ``V``, ``W``: the
-    corrections c of each point ``Xs`` (N, n) from state index ``i_corr`` with the sparse entries
-    ``ent`` = (k, j, i, n, m, v) of a :class:`~hil.estimation.field_measurement.CorrectionTables`, then
-    ψ (state ``i_rot``, −1: none) times the rotation's synthesis ``cb_rot``."""
+def add_corrections_points(Xs, V, W, src, i_corr, ent, cb_rot, i_rot, nmax, B):  # pragma: no cover - compiled
+    """``B`` (3, N) += Σ_k c_k B_k + ψ B_ψ at the N points ``Xs`` (N, n), point p's solid harmonics
+    those of column ``src[p]`` of ``V``, ``W``: the corrections c of each point from state index
+    ``i_corr`` with the sparse entries ``ent`` = (k, j, i, n, m, v) of a
+    :class:`~hil.estimation.field_measurement.CorrectionTables`, then ψ (state ``i_rot``, −1: none)
+    times the rotation's synthesis ``cb_rot``."""
     ent_k, ent_j, ent_i, ent_n, ent_m, ent_v = ent
     N = Xs.shape[0]
     for e in range(ent_k.shape[0]):  # the unit-coefficient fields, entry by entry (sparse)
@@ -274,10 +288,10 @@ def add_corrections_points(Xs, V, W, i_corr, ent, cb_rot, i_rot, nmax, B):  # pr
         v = ent_v[e]
         if ent_j[e] == 0:
             for p in range(N):
-                B[ii, p] += Xs[p, col] * v * V[nn, mm, p]
+                B[ii, p] += Xs[p, col] * v * V[nn, mm, src[p]]
         else:
             for p in range(N):
-                B[ii, p] += Xs[p, col] * v * W[nn, mm, p]
+                B[ii, p] += Xs[p, col] * v * W[nn, mm, src[p]]
     if i_rot >= 0:  # ψ times the rotation's field
         Rp = np.empty(N)
         for ii in range(3):
@@ -288,7 +302,7 @@ def add_corrections_points(Xs, V, W, i_corr, ent, cb_rot, i_rot, nmax, B):  # pr
                     r0 = cb_rot[ii, 0, nn, mm]
                     r1 = cb_rot[ii, 1, nn, mm]
                     for p in range(N):
-                        Rp[p] += r0 * V[nn, mm, p] + r1 * W[nn, mm, p]
+                        Rp[p] += r0 * V[nn, mm, src[p]] + r1 * W[nn, mm, src[p]]
             for p in range(N):
                 B[ii, p] += Xs[p, i_rot] * Rp[p]
 
@@ -318,30 +332,51 @@ def measurement_points(Xs, ri, B, Cm, i_bias, n_bias_obs, i_ext, axis, qi, vecto
             Y[p, 0] = math.sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2])
 
 
-@njit(cache=True)
-def ukf_update_kernel(x, chol, gamma, wm0, wc0, w, M, Cm, cb, nmax, i_bias, n_bias_obs, i_ext, axis, qi,
-                      vector, i_corr, ent, cb_rot, i_rot, y_pred, Pyy, Pxy):  # pragma: no cover - compiled
-    """Redrawn sigma points (2n + 1) of (x, chol), h at each, ``ŷ (m,)``, ``P_yy (m, m)``, ``P_xy (n, m)``.
+@njit(cache=True, inline="always")
+def unique_positions(Xs, src):  # pragma: no cover - compiled
+    """How many of the points ``Xs`` (N, n) need their own field synthesis: ``src[p]`` = the column of
+    point p's position ``Xs[p, :3]`` among them; a point whose position equals the centre's bit for bit
+    (one drawn along a column of the Cholesky factor beyond the position's: it is lower triangular)
+    takes column 0, the centre's."""
+    n_u = 0
+    for p in range(Xs.shape[0]):
+        if p > 0 and Xs[p, 0] == Xs[0, 0] and Xs[p, 1] == Xs[0, 1] and Xs[p, 2] == Xs[0, 2]:
+            src[p] = 0
+        else:
+            src[p] = n_u
+            n_u += 1
+    return n_u
 
-    h = |u| (or u), u = C (B_ITRF(M r) [+ Σ_k c_k B_k + ψ B_ψ]) + b [+ e C E(M r)], as
-    :meth:`hil.estimation.field_measurement.FieldMeasurementModel.predict`; the corrections c start at
-    state index ``i_corr`` and are the entries ``ent`` of a
-    :class:`~hil.estimation.field_measurement.CorrectionTables` (none when they are empty), ψ is at
-    ``i_rot`` (−1: none)."""
+
+@njit(cache=True, inline="always")
+def update_moments(x, chol, gamma, wm0, wc0, w, M, Cm, cb, nmax, i_bias, n_bias_obs, i_ext, axis, qi,
+                   vector, i_corr, ent, cb_rot, i_rot, y_pred, Pyy, Pxy):  # pragma: no cover - compiled
+    """The body of :func:`ukf_update_kernel`.  The IGRF synthesis runs once per distinct position
+    (:func:`unique_positions`): the same input gives the same bits, so this is exact."""
     n = x.shape[0]
     N = 2 * n + 1
     m = y_pred.shape[0]
     Xs = np.empty((N, n))
     draw_points(x, chol, gamma, n, True, Xs)
+    src = np.empty(N, dtype=np.int64)
+    n_u = unique_positions(Xs, src)
+    ru = np.empty((3, n_u))
+    for p in range(N):
+        k = src[p]
+        if p == 0 or k > 0:
+            for i in range(3):
+                ru[i, k] = M[i, 0] * Xs[p, 0] + M[i, 1] * Xs[p, 1] + M[i, 2] * Xs[p, 2]
+    V = np.empty((nmax + 2, nmax + 2, n_u))
+    W = np.empty((nmax + 2, nmax + 2, n_u))
+    Bu = np.empty((3, n_u))
+    field_points(ru, cb, nmax, V, W, Bu)
     ri = np.empty((3, N))
+    B = np.empty((3, N))
     for i in range(3):
         for p in range(N):
-            ri[i, p] = M[i, 0] * Xs[p, 0] + M[i, 1] * Xs[p, 1] + M[i, 2] * Xs[p, 2]
-    V = np.empty((nmax + 2, nmax + 2, N))
-    W = np.empty((nmax + 2, nmax + 2, N))
-    B = np.empty((3, N))
-    field_points(ri, cb, nmax, V, W, B)
-    add_corrections_points(Xs, V, W, i_corr, ent, cb_rot, i_rot, nmax, B)
+            ri[i, p] = ru[i, src[p]]
+            B[i, p] = Bu[i, src[p]]
+    add_corrections_points(Xs, V, W, src, i_corr, ent, cb_rot, i_rot, nmax, B)
     Y = np.empty((N, m))
     measurement_points(Xs, ri, B, Cm, i_bias, n_bias_obs, i_ext, axis, qi, vector, Y)
     weighted_mean(Y, wm0, w, y_pred)
@@ -352,9 +387,31 @@ def ukf_update_kernel(x, chol, gamma, wm0, wc0, w, M, Cm, cb, nmax, i_bias, n_bi
 
 
 @njit(cache=True)
-def ukf_posterior_kernel(x, P, K, S, Pxy, nu, schmidt, x1, P1, L1):  # pragma: no cover - compiled
-    """``x̂ = x̄ + K ν``; ``P̂ = P̄ − K P_xyᵀ`` (eq. 15) or, with consider rows (``schmidt``), the any-gain
-    form ``P̄ − K P_xyᵀ − P_xy Kᵀ + K S Kᵀ``; symmetrised into ``P1`` and factored into ``L1``."""
+def ukf_update_kernel(x, chol, gamma, wm0, wc0, w, M, Cm, cb, nmax, i_bias, n_bias_obs, i_ext, axis, qi,
+                      vector, i_corr, ent, cb_rot, i_rot, y_pred, Pyy, Pxy):  # pragma: no cover - compiled
+    """Redrawn sigma points (2n + 1) of (x, chol), h at each, ``ŷ (m,)``, ``P_yy (m, m)``, ``P_xy (n, m)``.
+
+    h = |u| (or u), u = C (B_ITRF(M r) [+ Σ_k c_k B_k + ψ B_ψ]) + b [+ e C E(M r)], as
+    :meth:`hil.estimation.field_measurement.FieldMeasurementModel.predict`; the corrections c start at
+    state index ``i_corr`` and are the entries ``ent`` of a
+    :class:`~hil.estimation.field_measurement.CorrectionTables` (none when they are empty), ψ is at
+    ``i_rot`` (−1: none)."""
+    update_moments(x, chol, gamma, wm0, wc0, w, M, Cm, cb, nmax, i_bias, n_bias_obs, i_ext, axis, qi, vector,
+                   i_corr, ent, cb_rot, i_rot, y_pred, Pyy, Pxy)
+
+
+@njit(cache=True, inline="always")
+def all_finite(a):  # pragma: no cover - compiled
+    """True when every entry of ``a`` (any shape) is finite."""
+    for v in a.flat:
+        if not math.isfinite(v):
+            return False
+    return True
+
+
+@njit(cache=True, inline="always")
+def posterior(x, P, K, S, Pxy, nu, schmidt, x1, P1, L1):  # pragma: no cover - compiled
+    """The body of :func:`ukf_posterior_kernel`."""
     n = x.shape[0]
     m = nu.shape[0]
     gain_step(x, K, nu, x1)
@@ -371,3 +428,63 @@ def ukf_posterior_kernel(x, P, K, S, Pxy, nu, schmidt, x1, P1, L1):  # pragma: n
             for j in range(n):
                 Pp[i, j] = Pp[i, j] - PK[i, j] + KSK[i, j]
     return symmetrise_factor(Pp, P1, L1)
+
+
+@njit(cache=True)
+def ukf_scalar_update_kernel(x, P, chol, gamma, wm0, wc0, w, M, A, has_att, cb, nmax, i_bias, n_bias_obs,
+                             i_ext, axis, qi, i_corr, ent_idx, ent_v, cb_rot, i_rot, y, r, scale, p_uw,
+                             schmidt, i_cons, n_cons, Pyy, Pxy, y_pred, nu, S_nom, S, K, x1, P1, L1,
+                             out):  # pragma: no cover - compiled
+    """A whole scalar (m = 1) measurement update up to the gate: the moments of :func:`ukf_update_kernel`
+    (h = |u|), then what :meth:`hil.estimation.gated_filter.GatedFilter._finish_update` computes from
+    them in the same operations, and the posterior of the gain as if the gate accepts.
+
+    ``A`` (3, 3) the attitude body ← J2000 (``has_att``; else I₃, C = A then) gives C = A Mᵀ
+    (:func:`~hil.estimation.compiled_common.body_from_itrf_kernel`); the correction entries come packed,
+    ``ent_idx`` (5, E) = (k, j, i, n, m) and ``ent_v`` (E,).  ``y`` nT the measurement, ``r`` nT² its
+    noise variance; underweighting ``S = scale ((1 + p_uw)
+    P_yy + r)`` when ``scale`` ≠ 1 or ``p_uw`` ≠ 0 (else ``S = S_nom = P_yy + r``: pass the same array
+    for both); with consider states (``schmidt``) the states ``i_cons`` … ``i_cons + n_cons − 1`` get no
+    gain and the posterior covariance is the any-gain form.  Outputs: ``Pyy``, ``Pxy``, ``y_pred``,
+    ``ν`` (1,), ``S_nom``, ``S`` (1, 1), ``K`` = P_xy / S (n, 1), the posterior ``x1``, ``P1`` and its
+    factor ``L1``, and ``out`` = (NIS, nominal NIS).
+
+    Returns :data:`STEP_OK`, :data:`STEP_NOT_PD` (the posterior needs the reference repair),
+    :data:`STEP_NONFINITE` (ŷ, P_yy or P_xy not finite) or :data:`STEP_S_NOT_PD`; with the last two
+    nothing after the moments is computed.
+    """
+    Cm = np.empty((3, 3))
+    if has_att:
+        body_from_itrf_kernel(A, M, Cm)
+    else:
+        for i in range(3):
+            for j in range(3):
+                Cm[i, j] = A[i, j]
+    ent = (ent_idx[0], ent_idx[1], ent_idx[2], ent_idx[3], ent_idx[4], ent_v)
+    update_moments(x, chol, gamma, wm0, wc0, w, M, Cm, cb, nmax, i_bias, n_bias_obs, i_ext, axis, qi, False,
+                   i_corr, ent, cb_rot, i_rot, y_pred, Pyy, Pxy)
+    if not (all_finite(y_pred) and all_finite(Pyy) and all_finite(Pxy)):
+        return STEP_NONFINITE
+    nu0 = y - y_pred[0]
+    nu[0] = nu0
+    weighted = scale != 1.0 or p_uw != 0.0
+    s_nom = Pyy[0, 0] + r
+    S_nom[0, 0] = s_nom
+    s = scale * ((1.0 + p_uw) * Pyy[0, 0] + r) if weighted else s_nom
+    S[0, 0] = s
+    if not s > 0.0:
+        return STEP_S_NOT_PD
+    nis = nu0 * nu0 / s
+    out[0] = nis
+    out[1] = nu0 * nu0 / s_nom if weighted else nis
+    n = x.shape[0]
+    for i in range(n):
+        K[i, 0] = 0.0 if i_cons <= i < i_cons + n_cons else Pxy[i, 0] / s
+    return STEP_OK if posterior(x, P, K, S, Pxy, nu, schmidt, x1, P1, L1) else STEP_NOT_PD
+
+
+@njit(cache=True)
+def ukf_posterior_kernel(x, P, K, S, Pxy, nu, schmidt, x1, P1, L1):  # pragma: no cover - compiled
+    """``x̂ = x̄ + K ν``; ``P̂ = P̄ − K P_xyᵀ`` (eq. 15) or, with consider rows (``schmidt``), the any-gain
+    form ``P̄ − K P_xyᵀ − P_xy Kᵀ + K S Kᵀ``; symmetrised into ``P1`` and factored into ``L1``."""
+    return posterior(x, P, K, S, Pxy, nu, schmidt, x1, P1, L1)

@@ -26,6 +26,7 @@ from hil.estimation.gating import (
     REASON_S_NOT_PD,
     REASON_STEP,
     GateConfig,
+    GateDecision,
     InnovationGate,
     StepDetector,
 )
@@ -211,13 +212,21 @@ class GatedFilter(abc.ABC):
             raise EstimationError(f"update at t={t_s!r} s but the state is at t={self._t!r} s: "
                                   "call predict(t) first (or use step)")
         mdl = self.measurement if model is None else model
-        yv = np.asarray(y, dtype=float).reshape(-1)
+        yv = (y if type(y) is np.ndarray and y.dtype == np.float64 and y.ndim == 1
+              else np.asarray(y, dtype=float).reshape(-1))
         m = yv.shape[0]
-        Rm = np.asarray(mdl.measurement_noise_cov(t_s) if R is None else R, dtype=float).reshape(m, m)
-        if not math.isfinite(float(yv.sum())):
+        Rm = np.asarray(mdl.measurement_noise_cov(t_s) if R is None else R, dtype=float)
+        if Rm.shape != (m, m):
+            Rm = Rm.reshape(m, m)
+        if not math.isfinite(sum(yv.tolist())):  # the sum: NaN/inf anywhere propagates into it
             return self._reject_early(REASON_NONFINITE_MEASUREMENT, m, yv, None)
-        y_pred, Pyy, Pxy, H, label = self._measurement_moments(mdl, float(t_s), m)
-        return self._finish_update(yv, y_pred, Pyy, Pxy, Rm, H, label)
+        return self._update_checked(yv, Rm, mdl, float(t_s), m)
+
+    def _update_checked(self, y: FloatArray, R: FloatArray, model: Any, t_s: float, m: int) -> UpdateResult:
+        """The update of a checked measurement ``y`` (m,) with noise ``R`` (m, m): the moments, then
+        :meth:`_finish_update`."""
+        y_pred, Pyy, Pxy, H, label = self._measurement_moments(model, t_s, m)
+        return self._finish_update(y, y_pred, Pyy, Pxy, R, H, label)
 
     @abc.abstractmethod
     def _measurement_moments(self, model: Any, t_s: float, m: int
@@ -289,26 +298,45 @@ class GatedFilter(abc.ABC):
                     nis_nom = math.nan
             else:
                 nis_nom = nis
-        dec = self._gate.decide(nis, m, self._n_updates)
-        warm = self._n_updates >= self._gate.config.warmup_updates
-        self._n_updates += 1
-        accepted, reason = dec.accepted, dec.reason
-        if accepted and self.step_detector is not None and warm:
-            z = nu / math.sqrt(s) if cho is None else np.linalg.solve(cho, nu)  # whitened: L⁻¹ν
-            if self.step_detector.observe(z):
-                accepted, reason = False, REASON_STEP
-        if not accepted:
-            self._n_rejected += 1
-            self._n_consec += 1
+        dec, reason = self._gate_decision(nis, m, nu, s if cho is None else cho)
+        if reason is not None:
             return UpdateResult(self._t, False, reason, nis, dec.threshold, m, nu, y_pred, S, S_nom,
                                 nis_nom, None, (), label)
-        self._n_consec = 0
         # K = P_xy S⁻¹ (eq. 16) by a solve: S Kᵀ = P_xyᵀ.
         K = Pxy / s if cho is None else cho_solve((cho, True), Pxy.T, check_finite=False).T
         if self.consider is not None:  # Schmidt: the consider parameters get no gain
             K = K.copy()
             K[self.consider] = 0.0
         x1, P1, chol, rep = self._posterior(K, S, Pxy, Pyy, H, nu)
+        constrained = self._commit(x1, P1, chol)
+        return UpdateResult(self._t, True, dec.reason, nis, dec.threshold, m, nu, y_pred, S, S_nom, nis_nom,
+                            K, () if rep is None else (rep,), label, constrained)
+
+    def _gate_decision(self, nis: float, m: int, nu: FloatArray, s_or_cho: Any
+                       ) -> tuple[GateDecision, str | None]:
+        """The gate's decision on an update of NIS ``nis`` and the step detector's on its innovation
+        ``nu`` (m,) whitened by ``s_or_cho`` (S as a float when m = 1, else the lower Cholesky factor of
+        S), with the counters: ``(decision, None)`` when accepted, else ``(decision, the rejection's
+        reason)``."""
+        dec = self._gate.decide(nis, m, self._n_updates)
+        warm = self._n_updates >= self._gate.config.warmup_updates
+        self._n_updates += 1
+        accepted, reason = dec.accepted, dec.reason
+        if accepted and self.step_detector is not None and warm:
+            z = (nu / math.sqrt(s_or_cho) if isinstance(s_or_cho, float)
+                 else np.linalg.solve(s_or_cho, nu))  # whitened: L⁻¹ν
+            if self.step_detector.observe(z):
+                accepted, reason = False, REASON_STEP
+        if not accepted:
+            self._n_rejected += 1
+            self._n_consec += 1
+            return dec, reason
+        self._n_consec = 0
+        return dec, None
+
+    def _commit(self, x1: FloatArray, P1: FloatArray, chol: FloatArray) -> bool:
+        """Make the posterior ``(x̂, P̂, its factor)`` of an accepted update the state, ``x̂`` through the
+        state constraint; True when that changed it."""
         constrained = False
         if self.state_constraint is not None:
             xc = np.asarray(self.state_constraint(x1), dtype=float)
@@ -318,5 +346,4 @@ class GatedFilter(abc.ABC):
         self._P = readonly(P1)
         self._chol = chol
         self._on_new_state()
-        return UpdateResult(self._t, True, dec.reason, nis, dec.threshold, m, nu, y_pred, S, S_nom, nis_nom,
-                            K, () if rep is None else (rep,), label, constrained)
+        return constrained

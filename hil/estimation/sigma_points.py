@@ -107,7 +107,8 @@ class UnscentedWeights:
     """Weights of the scaled unscented transform for dimension ``L`` (eqs. 12–13).
 
     ``wm``, ``wc``: ``(2L + 1,)``; ``gamma = √(L + λ)``; ``w`` = the common non-centre weight
-    ``1 / (2(L + λ))``. Order of points: centre, the L "+" points, the L "−" points.
+    ``1 / (2(L + λ))``; ``wm0``, ``wc0``: the centre weights ``wm[0]``, ``wc[0]`` as floats. Order of
+    points: centre, the L "+" points, the L "−" points.
     """
 
     L: int
@@ -119,6 +120,8 @@ class UnscentedWeights:
     w: float
     wm: FloatArray
     wc: FloatArray
+    wm0: float
+    wc0: float
 
     @property
     def n_points(self) -> int:
@@ -159,7 +162,8 @@ def unscented_weights(L: int, alpha: float = 1.0, beta: float = 2.0,
     wc[0] = lam / c + 1.0 - a * a + b
     wm.setflags(write=False)
     wc.setflags(write=False)
-    return UnscentedWeights(L=L, alpha=a, beta=b, kappa=k, lam=lam, gamma=math.sqrt(c), w=w, wm=wm, wc=wc)
+    return UnscentedWeights(L=L, alpha=a, beta=b, kappa=k, lam=lam, gamma=math.sqrt(c), w=w, wm=wm, wc=wc,
+                            wm0=float(wm[0]), wc0=float(wc[0]))
 
 
 def _cholesky(P: FloatArray) -> FloatArray:
