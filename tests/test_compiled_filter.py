@@ -201,6 +201,30 @@ def test_stage_arrays_equal_the_process_models_geometry(scenario: Scenario) -> N
         t += dt
 
 
+def test_stage_arrays_grow_along_a_regular_cadence(scenario: Scenario) -> None:
+    """A regular cadence makes each fill twice the last one (as many predictions as the stage-time cap
+    allows), a break starts again at ``ahead``; the geometry stays the model's."""
+    from hil.estimation.compiled import StageArrays
+
+    proc = build_filter(scenario).process
+    stages = StageArrays(proc, ahead=3)
+    sizes = []
+    t = 0.0
+    for k in range(70):
+        dt = 12.0 if k != 40 else 30.0
+        n_before = stages._last_j, stages._next
+        nsub, h, ms, suns, moons = stages.get(t, t + dt)
+        if (stages._last_j, stages._next) != n_before:
+            sizes.append(stages._last_j)
+        n_ref, h_ref, se = proc.stage_environment(t, t + dt)
+        assert (nsub, h) == (n_ref, h_ref)
+        np.testing.assert_array_equal(ms, se.m_j2000_to_itrf)
+        np.testing.assert_array_equal(suns, se.sun_j2000_m)
+        np.testing.assert_array_equal(moons, se.moon_j2000_m)
+        t += dt
+    assert sizes[:4] == [3, 6, 12, 24] and sizes[4] == 3  # k = 40 breaks the cadence
+
+
 def test_attitude_binding_equals_quat_to_matrix() -> None:
     """The per-sample attitude matrix (scalar arithmetic) is quat_to_matrix's, bit for bit."""
     from hil.estimation.field_measurement import FieldMeasurementModel

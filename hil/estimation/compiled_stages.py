@@ -30,16 +30,18 @@ STAGE_TIMES_AHEAD = 4096
 
 
 class StageArrays:
-    """Geometry at the RK4 stage times of predictions, in arrays, computed ``ahead`` predictions at a time.
+    """Geometry at the RK4 stage times of predictions, in arrays, computed many predictions at a time.
 
     ``get(t0_s, t1_s)`` → ``(nsub, h, ms (K, 3, 3), suns (K, 3), moons (K, 3))`` with K = 2·nsub + 1
     the stage times ``t₀ + k h/2`` (:meth:`OrbitProcessModel.stage_environment`).  Keyed by the µs keys
     of ``(t₀, t₁)`` and nsub (an interval a rounding longer than a multiple of the step gets one sub-step
     more, so the same key with another nsub is another entry); a miss looks up the stage times of
-    ``(t₀ + j Δt, t₁ + j Δt)``, j < ``ahead``, Δt = t₁ − t₀, with this nsub in one
-    :meth:`EnvironmentCache.lookup` that evaluates only the stage times not cached yet (the values depend
-    on the time alone, so they are the reference's); j stops earlier when the stage times would exceed
-    :data:`STAGE_TIMES_AHEAD`.  At most ``4·ahead`` predictions are kept, the oldest dropped first.
+    ``(t₀ + j Δt, t₁ + j Δt)``, j < J, Δt = t₁ − t₀, with this nsub in one :meth:`EnvironmentCache.lookup`
+    (the values depend on the time alone, so they are the reference's).  J is ``ahead``, doubled for
+    each miss that continues the previous fill's cadence (the prediction right after its last one), at
+    most :data:`STAGE_TIMES_AHEAD` stage times: each lookup has a fixed cost that a regular cadence then
+    shares among more predictions.  At most ``4·ahead`` predictions are kept besides those of the last
+    fill, the oldest dropped first.
     """
 
     def __init__(self, process: OrbitProcessModel, ahead: int = 100) -> None:
@@ -47,6 +49,9 @@ class StageArrays:
         self.ahead = max(1, int(ahead))
         #: (µs key of t₀, of t₁, nsub) → (the block of a fill: ms, suns, moons by prediction; the row)
         self._d: dict[tuple[int, int, int], tuple[tuple[FloatArray, FloatArray, FloatArray], int]] = {}
+        #: The key of the prediction after the last fill's last one, and that fill's J.
+        self._next: tuple[int, int, int] | None = None
+        self._last_j = 0
 
     def get(self, t0_s: float, t1_s: float) -> tuple[int, float, FloatArray, FloatArray, FloatArray]:
         nsub, h, (ms, suns, moons), j = self.get_block(t0_s, t1_s)
@@ -68,7 +73,9 @@ class StageArrays:
     def _fill(self, t0: float, t1: float, nsub: int, h: float) -> None:
         span = t1 - t0
         K = 2 * nsub + 1
-        ahead = max(1, min(self.ahead, STAGE_TIMES_AHEAD // K))
+        key = (EnvironmentCache.key(t0), EnvironmentCache.key(t1), nsub)
+        want = 2 * self._last_j if key == self._next else self.ahead
+        ahead = max(1, min(want, STAGE_TIMES_AHEAD // K))
         j = np.arange(ahead, dtype=np.float64)
         t0s = t0 + span * j
         t0s[0] = t0
@@ -76,7 +83,7 @@ class StageArrays:
         t1s[0] = t1
         stages = t0s[:, None] + (0.5 * h) * np.arange(K, dtype=np.float64)[None, :]
         stages[:, -1] = t1s
-        se = self.process.env_cache.lookup(stages.reshape(-1), fresh=False)
+        se = self.process.env_cache.lookup(stages.reshape(-1))
         block = (np.ascontiguousarray(se.m_j2000_to_itrf.reshape(ahead, K, 3, 3)),
                  np.ascontiguousarray(se.sun_j2000_m.reshape(ahead, K, 3)),
                  np.ascontiguousarray(se.moon_j2000_m.reshape(ahead, K, 3)))
@@ -85,7 +92,10 @@ class StageArrays:
         k1s = EnvironmentCache.keys(t1s).tolist()
         for i, (a, b) in enumerate(zip(k0s, k1s, strict=True)):
             d[(a, b, nsub)] = (block, i)
-        while len(d) > 4 * self.ahead:  # the oldest first (insertion order)
+        t0n = t0 + span * float(ahead)  # the next prediction at this cadence, as the rows' times
+        self._next = (EnvironmentCache.key(t0n), EnvironmentCache.key(t0n + span), nsub)
+        self._last_j = ahead
+        while len(d) > 4 * self.ahead + ahead:  # the oldest first (insertion order)
             del d[next(iter(d))]
 
 
