@@ -117,6 +117,11 @@ def _step_outputs(n: int) -> tuple[FloatArray, FloatArray, FloatArray, FloatArra
     return np.empty(n), np.empty((n, n)), np.empty((n, n)), np.empty((n, n))
 
 
+def _posterior_outputs(n: int) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Empty ``(x (n,), P (n, n), chol (n, n))`` for a posterior kernel to fill."""
+    return np.empty(n), np.empty((n, n)), np.empty((n, n))
+
+
 class _CompiledSteps(GatedFilter):
     """What both compiled filters add to their reference class: the process model's arrays, the
     compiled Cholesky factor of a state that is set, the reference prediction for other process models,
@@ -162,18 +167,19 @@ class CompiledUKF(_CompiledSteps, UnscentedKalmanFilter):
     """
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
-        #: Scratch of the scalar update kernel: P_xy (n, 1), P_yy (1, 1), the NIS pair (2,).
+        #: Scratch of the scalar update kernel: P_xy (n, 1), P_yy (1, 1), (NIS, nominal NIS, S) (3,).
         self._scratch: tuple[FloatArray, FloatArray, FloatArray] | None = None
         #: Scratch of the prediction kernel with redrawn updates: the propagated points, the noise root.
         self._predict_scratch: tuple[FloatArray, FloatArray] | None = None
-        self._entries: tuple[CorrectionTables, NDArray[np.int64], FloatArray] | None = None
+        #: The model's correction tables (None: none) and degree, with their kernel arguments.
+        self._tables: tuple[CorrectionTables | None, int, tuple[Any, ...]] | None = None
         super().__init__(*args, **kwargs)
 
     # -------------------------------------------------------------- predict
     def _predict_compiled(self, cp: CompiledProcess, t0: float, t1: float) -> PredictRecord | None:
         x = self._x
         n = x.shape[0]
-        sq_in = cp.sq_base if cp.rsw else self._sqrt_q(np.asarray(self.process.process_noise_cov(t0, t1, x)))
+        sq_in = cp.sq_base  # the model's Q is its diagonal base_noise_cov, or the RSW form the kernel builds
         q = sq_in.shape[0]
         L = n + q
         wts = self.weights(L)
@@ -229,13 +235,17 @@ class CompiledUKF(_CompiledSteps, UnscentedKalmanFilter):
         if inputs is None or inputs[9]:
             return super()._update_checked(y, R, model, t_s, m)
         M, A, cb, _, i_bias, n_obs, i_ext, axis, qi, _, tab = inputs
-        if tab is None:
-            tab = _no_corrections(model.igrf.nmax)
+        nmax = model.igrf.nmax
+        tabs = self._tables
+        if tabs is None or tabs[0] is not tab or tabs[1] != nmax:
+            packed = self._packed_tables(_no_corrections(nmax) if tab is None else tab)
+            tabs = self._tables = (tab, nmax, packed)
+        i_corr, ent_idx, ent_v, cb_rot, i_rot = tabs[2]
         x = self._x
         n = x.shape[0]
         scr = self._scratch
         if scr is None or scr[0].shape[0] != n:
-            scr = self._scratch = (np.empty((n, 1)), np.empty((1, 1)), np.empty(2))
+            scr = self._scratch = (np.empty((n, 1)), np.empty((1, 1)), np.empty(3))
         Pxy, Pyy, out = scr
         i_cons = n_cons = 0
         if cons is not None:
@@ -248,19 +258,18 @@ class CompiledUKF(_CompiledSteps, UnscentedKalmanFilter):
         S_nom = np.empty((1, 1))
         S = np.empty((1, 1)) if weighted else S_nom
         K = np.empty((n, 1))
-        x1, P1, _, chol = _step_outputs(n)
-        ent_idx, ent_v = self._packed_entries(tab)
+        x1, P1, chol = _posterior_outputs(n)
         status = compiled_ukf.ukf_scalar_update_kernel(
             x, self._P, self._chol, wts.gamma, wts.wm0, wts.wc0, wts.w, M, _EYE3 if A is None else A,
-            A is not None, cb, model.igrf.nmax, i_bias, n_obs, i_ext, axis, qi, tab.start, ent_idx, ent_v,
-            tab.cb_rot, tab.i_rot, float(y[0]), float(R[0, 0]), self._scale, self._p, cons is not None,
-            i_cons, n_cons, Pyy, Pxy, y_pred, nu, S_nom, S, K, x1, P1, chol, out)
+            A is not None, cb, nmax, i_bias, n_obs, i_ext, axis, qi, i_corr, ent_idx, ent_v, cb_rot, i_rot,
+            float(y[0]), float(R[0, 0]), self._scale, self._p, cons is not None, i_cons, n_cons, Pyy, Pxy,
+            y_pred, nu, S_nom, S, K, x1, P1, chol, out)
         if status == compiled_ukf.STEP_NONFINITE:
             return self._reject_early(REASON_NONFINITE_PREDICTION, 1, y, y_pred, label="redrawn")
         if status == compiled_ukf.STEP_S_NOT_PD:
             return self._reject_early(REASON_S_NOT_PD, 1, y, y_pred, S, S_nom, "redrawn")
-        nis, nis_nom = out.tolist()
-        dec, reason = self._gate_decision(nis, 1, nu, float(S[0, 0]))
+        nis, nis_nom, s = out.tolist()
+        dec, reason = self._gate_decision(nis, 1, nu, s)
         if reason is not None:
             return UpdateResult(self._t, False, reason, nis, dec.threshold, 1, nu, y_pred, S, S_nom, nis_nom,
                                 None, (), "redrawn")
@@ -271,19 +280,17 @@ class CompiledUKF(_CompiledSteps, UnscentedKalmanFilter):
         return UpdateResult(self._t, True, dec.reason, nis, dec.threshold, 1, nu, y_pred, S, S_nom, nis_nom,
                             K, () if rep is None else (rep,), "redrawn", constrained)
 
-    def _packed_entries(self, tab: CorrectionTables) -> tuple[NDArray[np.int64], FloatArray]:
-        """The unit-coefficient entries ``(k, j, i, n, m)`` (5, E) and ``v`` (E,) of ``tab``, packed once
-        per table (:func:`~hil.estimation.compiled_ukf.ukf_scalar_update_kernel`'s arguments)."""
-        packed = self._entries
-        if packed is None or packed[0] is not tab:
-            k, j, i, nn, mm, v = tab.entries()
-            packed = self._entries = (tab, np.ascontiguousarray(np.stack((k, j, i, nn, mm)), dtype=np.int64),
-                                      np.ascontiguousarray(v, dtype=np.float64))
-        return packed[1], packed[2]
+    @staticmethod
+    def _packed_tables(tab: CorrectionTables) -> tuple[int, NDArray[np.int64], FloatArray, FloatArray, int]:
+        """``(first state, (k, j, i, n, m) (5, E), v (E,), cb_rot, ψ state)`` of ``tab``: its arguments of
+        :func:`~hil.estimation.compiled_ukf.ukf_scalar_update_kernel`."""
+        k, j, i, nn, mm, v = tab.entries()
+        return (tab.start, np.ascontiguousarray(np.stack((k, j, i, nn, mm)), dtype=np.int64),
+                np.ascontiguousarray(v, dtype=np.float64), tab.cb_rot, tab.i_rot)
 
     def _posterior(self, K: FloatArray, S: FloatArray, Pxy: FloatArray, Pyy: FloatArray, H: FloatArray | None,
                    nu: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, RepairRecord | None]:
-        x1, P1, _, chol = _step_outputs(self._x.shape[0])
+        x1, P1, chol = _posterior_outputs(self._x.shape[0])
         ok = compiled_ukf.ukf_posterior_kernel(self._x, self._P, np.ascontiguousarray(K), S, Pxy, nu,
                                                self.consider is not None, x1, P1, chol)
         return self._kernel_posterior(ok, x1, P1, chol)
@@ -323,6 +330,6 @@ class CompiledEKF(_CompiledSteps, ExtendedKalmanFilter):
                    nu: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, RepairRecord | None]:
         if H is None or self.consider is not None:
             return super()._posterior(K, S, Pxy, Pyy, H, nu)
-        x1, P1, _, chol = _step_outputs(self._x.shape[0])
+        x1, P1, chol = _posterior_outputs(self._x.shape[0])
         ok = ekf_posterior_kernel(self._x, self._P, np.ascontiguousarray(K), S, Pyy, H, nu, x1, P1, chol)
         return self._kernel_posterior(ok, x1, P1, chol)

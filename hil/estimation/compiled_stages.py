@@ -12,6 +12,7 @@ noise) and gives a prediction's kernel arguments.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -52,6 +53,8 @@ class StageArrays:
         #: The key of the prediction after the last fill's last one, and that fill's J.
         self._next: tuple[int, int, int] | None = None
         self._last_j = 0
+        self._span = 0.0  # the last span, s, and its rk4_substeps (a zero span has none)
+        self._sub = (0, 0.0)
 
     def get(self, t0_s: float, t1_s: float) -> tuple[int, float, FloatArray, FloatArray, FloatArray]:
         nsub, h, (ms, suns, moons), j = self.get_block(t0_s, t1_s)
@@ -62,7 +65,11 @@ class StageArrays:
         """``(nsub, h, (ms, suns, moons), j)``: :meth:`get`'s geometry as row ``j`` of the arrays
         ``ms`` (J, K, 3, 3), ``suns``, ``moons`` (J, K, 3) of the fill that holds it (C-contiguous, so
         every row is)."""
-        nsub, h = rk4_substeps(t0_s, t1_s, self.process.step_s)
+        span = float(t1_s) - float(t0_s)
+        if span != self._span:  # rk4_substeps depends on the span alone
+            self._span = span
+            self._sub = rk4_substeps(t0_s, t1_s, self.process.step_s)
+        nsub, h = self._sub
         key = (EnvironmentCache.key(t0_s), EnvironmentCache.key(t1_s), nsub)
         hit = self._d.get(key)
         if hit is None:
@@ -119,11 +126,19 @@ class CompiledProcess:
         self.rsw_var = (np.square(np.array(proc.sigma_acc_rsw_m_s2, dtype=np.float64)) if self.rsw
                         else np.zeros(3))
         self.sq_base = np.diag(np.sqrt(np.diagonal(proc.base_noise_cov)))
+        self._ext_span = math.nan  # the last span, s, and its ring-current transition (φ, γ)
+        self._ext = (0.0, 0.0)
 
     def kernel_args(self, t0_s: float, t1_s: float) -> tuple[Any, ...]:
         """``(layout, φ, γ, nsub, h, j, ms, suns, moons, grav, hp, fp, ip)`` of the prediction t₀ → t₁ (s):
         the arguments the prediction kernels take after their state and noise; the stage geometry is row
         ``j`` of ``ms``, ``suns``, ``moons`` (:meth:`StageArrays.get_block`)."""
         nsub, h, (ms, suns, moons), j = self.stages.get_block(t0_s, t1_s)
-        phi, gam = self.proc.external_transition(t0_s, t1_s) if self.n_ext else (0.0, 0.0)
+        phi, gam = 0.0, 0.0
+        if self.n_ext:
+            span = float(t1_s) - float(t0_s)
+            if span != self._ext_span:  # the transition depends on the span alone
+                self._ext_span = span
+                self._ext = self.proc.external_transition(t0_s, t1_s)
+            phi, gam = self._ext
         return (self.layout, phi, gam, nsub, h, j, ms, suns, moons, *self.proc.force_args)

@@ -447,7 +447,7 @@ def ukf_scalar_update_kernel(x, P, chol, gamma, wm0, wc0, w, M, A, has_att, cb, 
     for both); with consider states (``schmidt``) the states ``i_cons`` … ``i_cons + n_cons − 1`` get no
     gain and the posterior covariance is the any-gain form.  Outputs: ``Pyy``, ``Pxy``, ``y_pred``,
     ``ν`` (1,), ``S_nom``, ``S`` (1, 1), ``K`` = P_xy / S (n, 1), the posterior ``x1``, ``P1`` and its
-    factor ``L1``, and ``out`` = (NIS, nominal NIS).
+    factor ``L1``, and ``out`` = (NIS, nominal NIS, S).
 
     Returns :data:`STEP_OK`, :data:`STEP_NOT_PD` (the posterior needs the reference repair),
     :data:`STEP_NONFINITE` (ŷ, P_yy or P_xy not finite) or :data:`STEP_S_NOT_PD`; with the last two
@@ -477,6 +477,7 @@ def ukf_scalar_update_kernel(x, P, chol, gamma, wm0, wc0, w, M, A, has_att, cb, 
     nis = nu0 * nu0 / s
     out[0] = nis
     out[1] = nu0 * nu0 / s_nom if weighted else nis
+    out[2] = s
     n = x.shape[0]
     for i in range(n):
         K[i, 0] = 0.0 if i_cons <= i < i_cons + n_cons else Pxy[i, 0] / s
