@@ -308,23 +308,31 @@ def add_corrections_points(Xs, V, W, src, i_corr, ent, cb_rot, i_rot, nmax, B): 
 
 
 @njit(cache=True, inline="always")
-def measurement_points(Xs, ri, B, Cm, i_bias, n_bias_obs, i_ext, axis, qi, vector, Y):  # pragma: no cover
+def measurement_points(Xs, ru, src, B, Cm, i_bias, n_bias_obs, i_ext, axis, qi, vector,
+                       Y):  # pragma: no cover - compiled
     """h at N points ``Xs`` (N, n) into ``Y`` (N, m), nT: u = C B + b [+ e C E(r_ITRF)] (body frame) and
-    |u| (or u when ``vector``), with ``B`` (3, N) the field at the ITRF points ``ri`` (3, N) m, ``Cm``
-    body ← ITRF, the first ``n_bias_obs`` biases from ``i_bias`` and the ring current at ``i_ext``
-    (−1: none) along ``axis`` with induction ``qi``."""
+    |u| (or u when ``vector``), with ``B`` (3, N) the field at the points' ITRF positions, column
+    ``src[p]`` of ``ru`` (3, N_u) m, ``Cm`` body ← ITRF, the first ``n_bias_obs`` biases from ``i_bias``
+    and the ring current at ``i_ext`` (−1: none) along ``axis`` with induction ``qi`` (its unit field
+    E once per position)."""
     u = np.empty(3)
-    ev = np.empty(3)
     has_ext = i_ext >= 0
+    E = np.empty((3, ru.shape[1] if has_ext else 0))
+    if has_ext:
+        ev = np.empty(3)
+        for k in range(ru.shape[1]):
+            ring_basis(ru[0, k], ru[1, k], ru[2, k], axis[0], axis[1], axis[2], qi, ev)
+            for i in range(3):
+                E[i, k] = ev[i]
     for p in range(Xs.shape[0]):
         for i in range(3):
             bb = Xs[p, i_bias + i] if i < n_bias_obs else 0.0
             u[i] = Cm[i, 0] * B[0, p] + Cm[i, 1] * B[1, p] + Cm[i, 2] * B[2, p] + bb
         if has_ext:
             e_amp = Xs[p, i_ext]
-            ring_basis(ri[0, p], ri[1, p], ri[2, p], axis[0], axis[1], axis[2], qi, ev)
+            k = src[p]
             for i in range(3):
-                u[i] += e_amp * ev[0] * Cm[i, 0] + e_amp * ev[1] * Cm[i, 1] + e_amp * ev[2] * Cm[i, 2]
+                u[i] += e_amp * E[0, k] * Cm[i, 0] + e_amp * E[1, k] * Cm[i, 1] + e_amp * E[2, k] * Cm[i, 2]
         if vector:
             for i in range(3):
                 Y[p, i] = u[i]
@@ -351,8 +359,9 @@ def unique_positions(Xs, src):  # pragma: no cover - compiled
 @njit(cache=True, inline="always")
 def update_moments(x, chol, gamma, wm0, wc0, w, M, Cm, cb, nmax, i_bias, n_bias_obs, i_ext, axis, qi,
                    vector, i_corr, ent, cb_rot, i_rot, y_pred, Pyy, Pxy):  # pragma: no cover - compiled
-    """The body of :func:`ukf_update_kernel`.  The IGRF synthesis runs once per distinct position
-    (:func:`unique_positions`): the same input gives the same bits, so this is exact."""
+    """The body of :func:`ukf_update_kernel`.  The IGRF synthesis and the ring current's unit field run
+    once per distinct position (:func:`unique_positions`): the same input gives the same bits, so this is
+    exact."""
     n = x.shape[0]
     N = 2 * n + 1
     m = y_pred.shape[0]
@@ -370,15 +379,13 @@ def update_moments(x, chol, gamma, wm0, wc0, w, M, Cm, cb, nmax, i_bias, n_bias_
     W = np.empty((nmax + 2, nmax + 2, n_u))
     Bu = np.empty((3, n_u))
     field_points(ru, cb, nmax, V, W, Bu)
-    ri = np.empty((3, N))
     B = np.empty((3, N))
     for i in range(3):
         for p in range(N):
-            ri[i, p] = ru[i, src[p]]
             B[i, p] = Bu[i, src[p]]
     add_corrections_points(Xs, V, W, src, i_corr, ent, cb_rot, i_rot, nmax, B)
     Y = np.empty((N, m))
-    measurement_points(Xs, ri, B, Cm, i_bias, n_bias_obs, i_ext, axis, qi, vector, Y)
+    measurement_points(Xs, ru, src, B, Cm, i_bias, n_bias_obs, i_ext, axis, qi, vector, Y)
     weighted_mean(Y, wm0, w, y_pred)
     DY = np.empty((N, m))
     deviations(Y, y_pred, DY)
