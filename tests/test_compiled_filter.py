@@ -202,8 +202,8 @@ def test_stage_arrays_equal_the_process_models_geometry(scenario: Scenario) -> N
 
 
 def test_stage_arrays_grow_along_a_regular_cadence(scenario: Scenario) -> None:
-    """A regular cadence makes each fill twice the last one (as many predictions as the stage-time cap
-    allows), a break starts again at ``ahead``; the geometry stays the model's."""
+    """A regular cadence makes each fill twice the last one (up to FILL_GROWTH_MAX · ahead predictions),
+    a break starts again at ``ahead``; the geometry stays the model's."""
     from hil.estimation.compiled import StageArrays
 
     proc = build_filter(scenario).process
@@ -222,7 +222,7 @@ def test_stage_arrays_grow_along_a_regular_cadence(scenario: Scenario) -> None:
         np.testing.assert_array_equal(suns, se.sun_j2000_m)
         np.testing.assert_array_equal(moons, se.moon_j2000_m)
         t += dt
-    assert sizes[:4] == [3, 6, 12, 24] and sizes[4] == 3  # k = 40 breaks the cadence
+    assert sizes[:5] == [3, 6, 12, 12, 12] and sizes[5] == 3  # k = 40 breaks the cadence
 
 
 def test_attitude_binding_equals_quat_to_matrix() -> None:

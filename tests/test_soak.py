@@ -31,6 +31,7 @@ from typing import Any
 
 import pytest
 
+from hil.estimation.compiled_stages import FILL_GROWTH_MAX
 from hil.estimation.setup import build_filter
 from hil.io.frames_source import iter_frames
 from hil.io.mcap_sink import McapSink, read_topics
@@ -149,8 +150,9 @@ def test_nothing_is_lost(soak: dict[str, Any]) -> None:
 
 
 def test_environment_cache_stays_within_its_bound(soak: dict[str, Any]) -> None:
-    # one chunk beyond the bound at most: a chunk is 4 new stage times × 100 intervals at 12 s / 6 s steps
-    assert soak["cache_entries"] <= CACHE_ENTRIES + 400
+    # one chunk beyond the bound at most: a chunk is 4 new stage times × up to FILL_GROWTH_MAX · 100
+    # intervals (a StageArrays fill) at 12 s / 6 s steps
+    assert soak["cache_entries"] <= CACHE_ENTRIES + 4 * FILL_GROWTH_MAX * 100
 
 
 def test_python_heap_stays_flat_after_warm_up(soak: dict[str, Any]) -> None:

@@ -20,9 +20,12 @@ from numpy.typing import NDArray
 
 from hil.estimation.orbit_process import EnvironmentCache, OrbitProcessModel, rk4_substeps
 
-__all__ = ["STAGE_TIMES_AHEAD", "CompiledProcess", "StageArrays"]
+__all__ = ["FILL_GROWTH_MAX", "STAGE_TIMES_AHEAD", "CompiledProcess", "StageArrays"]
 
 FloatArray = NDArray[np.float64]
+
+#: A fill that continues a regular cadence holds at most this many times ``ahead`` predictions.
+FILL_GROWTH_MAX = 4
 
 #: Stage times a :class:`StageArrays` miss evaluates at most: the ``ahead`` predictions of a cadence up to
 #: 2 min at 6 s steps; a long one-off interval (a hand-over from the acquisition fit, a gap) looks ahead by
@@ -39,10 +42,10 @@ class StageArrays:
     more, so the same key with another nsub is another entry); a miss looks up the stage times of
     ``(t₀ + j Δt, t₁ + j Δt)``, j < J, Δt = t₁ − t₀, with this nsub in one :meth:`EnvironmentCache.lookup`
     (the values depend on the time alone, so they are the reference's).  J is ``ahead``, doubled for
-    each miss that continues the previous fill's cadence (the prediction right after its last one), at
-    most :data:`STAGE_TIMES_AHEAD` stage times: each lookup has a fixed cost that a regular cadence then
-    shares among more predictions.  At most ``4·ahead`` predictions are kept besides those of the last
-    fill, the oldest dropped first.
+    each miss that continues the previous fill's cadence (the prediction right after its last one), up
+    to :data:`FILL_GROWTH_MAX` · ``ahead`` and at most :data:`STAGE_TIMES_AHEAD` stage times: each
+    lookup has a fixed cost that a regular cadence then shares among more predictions.  At most
+    ``4·ahead`` predictions are kept besides those of the last fill, the oldest dropped first.
     """
 
     def __init__(self, process: OrbitProcessModel, ahead: int = 100) -> None:
@@ -81,7 +84,7 @@ class StageArrays:
         span = t1 - t0
         K = 2 * nsub + 1
         key = (EnvironmentCache.key(t0), EnvironmentCache.key(t1), nsub)
-        want = 2 * self._last_j if key == self._next else self.ahead
+        want = min(2 * self._last_j, FILL_GROWTH_MAX * self.ahead) if key == self._next else self.ahead
         ahead = max(1, min(want, STAGE_TIMES_AHEAD // K))
         j = np.arange(ahead, dtype=np.float64)
         t0s = t0 + span * j
