@@ -12,6 +12,7 @@ noise) and gives a prediction's kernel arguments.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -19,9 +20,12 @@ from numpy.typing import NDArray
 
 from hil.estimation.orbit_process import EnvironmentCache, OrbitProcessModel, rk4_substeps
 
-__all__ = ["STAGE_TIMES_AHEAD", "CompiledProcess", "StageArrays"]
+__all__ = ["FILL_GROWTH_MAX", "STAGE_TIMES_AHEAD", "CompiledProcess", "StageArrays"]
 
 FloatArray = NDArray[np.float64]
+
+#: A fill that continues a regular cadence holds at most this many times ``ahead`` predictions.
+FILL_GROWTH_MAX = 4
 
 #: Stage times a :class:`StageArrays` miss evaluates at most: the ``ahead`` predictions of a cadence up to
 #: 2 min at 6 s steps; a long one-off interval (a hand-over from the acquisition fit, a gap) looks ahead by
@@ -30,36 +34,58 @@ STAGE_TIMES_AHEAD = 4096
 
 
 class StageArrays:
-    """Geometry at the RK4 stage times of predictions, in arrays, computed ``ahead`` predictions at a time.
+    """Geometry at the RK4 stage times of predictions, in arrays, computed many predictions at a time.
 
     ``get(t0_s, t1_s)`` → ``(nsub, h, ms (K, 3, 3), suns (K, 3), moons (K, 3))`` with K = 2·nsub + 1
     the stage times ``t₀ + k h/2`` (:meth:`OrbitProcessModel.stage_environment`).  Keyed by the µs keys
     of ``(t₀, t₁)`` and nsub (an interval a rounding longer than a multiple of the step gets one sub-step
     more, so the same key with another nsub is another entry); a miss looks up the stage times of
-    ``(t₀ + j Δt, t₁ + j Δt)``, j < ``ahead``, Δt = t₁ − t₀, with this nsub in one
-    :meth:`EnvironmentCache.lookup` that evaluates only the stage times not cached yet (the values depend
-    on the time alone, so they are the reference's); j stops earlier when the stage times would exceed
-    :data:`STAGE_TIMES_AHEAD`.  At most ``4·ahead`` predictions are kept, the oldest dropped first.
+    ``(t₀ + j Δt, t₁ + j Δt)``, j < J, Δt = t₁ − t₀, with this nsub in one :meth:`EnvironmentCache.lookup`
+    (the values depend on the time alone, so they are the reference's).  J is ``ahead``, doubled for
+    each miss that continues the previous fill's cadence (the prediction right after its last one), up
+    to :data:`FILL_GROWTH_MAX` · ``ahead`` and at most :data:`STAGE_TIMES_AHEAD` stage times: each
+    lookup has a fixed cost that a regular cadence then shares among more predictions.  At most
+    ``4·ahead`` predictions are kept besides those of the last fill, the oldest dropped first.
     """
 
     def __init__(self, process: OrbitProcessModel, ahead: int = 100) -> None:
         self.process = process
         self.ahead = max(1, int(ahead))
-        self._d: dict[tuple[int, int, int], tuple[FloatArray, FloatArray, FloatArray]] = {}
+        #: (µs key of t₀, of t₁, nsub) → (the block of a fill: ms, suns, moons by prediction; the row)
+        self._d: dict[tuple[int, int, int], tuple[tuple[FloatArray, FloatArray, FloatArray], int]] = {}
+        #: The key of the prediction after the last fill's last one, and that fill's J.
+        self._next: tuple[int, int, int] | None = None
+        self._last_j = 0
+        self._span = 0.0  # the last span, s, and its rk4_substeps (a zero span has none)
+        self._sub = (0, 0.0)
 
     def get(self, t0_s: float, t1_s: float) -> tuple[int, float, FloatArray, FloatArray, FloatArray]:
-        nsub, h = rk4_substeps(t0_s, t1_s, self.process.step_s)
+        nsub, h, (ms, suns, moons), j = self.get_block(t0_s, t1_s)
+        return nsub, h, ms[j], suns[j], moons[j]
+
+    def get_block(self, t0_s: float, t1_s: float
+                  ) -> tuple[int, float, tuple[FloatArray, FloatArray, FloatArray], int]:
+        """``(nsub, h, (ms, suns, moons), j)``: :meth:`get`'s geometry as row ``j`` of the arrays
+        ``ms`` (J, K, 3, 3), ``suns``, ``moons`` (J, K, 3) of the fill that holds it (C-contiguous, so
+        every row is)."""
+        span = float(t1_s) - float(t0_s)
+        if span != self._span:  # rk4_substeps depends on the span alone
+            self._span = span
+            self._sub = rk4_substeps(t0_s, t1_s, self.process.step_s)
+        nsub, h = self._sub
         key = (EnvironmentCache.key(t0_s), EnvironmentCache.key(t1_s), nsub)
         hit = self._d.get(key)
         if hit is None:
             self._fill(t0_s, t1_s, nsub, h)
             hit = self._d[key]
-        return nsub, h, hit[0], hit[1], hit[2]
+        return nsub, h, hit[0], hit[1]
 
     def _fill(self, t0: float, t1: float, nsub: int, h: float) -> None:
         span = t1 - t0
         K = 2 * nsub + 1
-        ahead = max(1, min(self.ahead, STAGE_TIMES_AHEAD // K))
+        key = (EnvironmentCache.key(t0), EnvironmentCache.key(t1), nsub)
+        want = min(2 * self._last_j, FILL_GROWTH_MAX * self.ahead) if key == self._next else self.ahead
+        ahead = max(1, min(want, STAGE_TIMES_AHEAD // K))
         j = np.arange(ahead, dtype=np.float64)
         t0s = t0 + span * j
         t0s[0] = t0
@@ -67,15 +93,19 @@ class StageArrays:
         t1s[0] = t1
         stages = t0s[:, None] + (0.5 * h) * np.arange(K, dtype=np.float64)[None, :]
         stages[:, -1] = t1s
-        se = self.process.env_cache.lookup(stages.reshape(-1), fresh=False)
-        ms = se.m_j2000_to_itrf.reshape(ahead, K, 3, 3)
-        suns = se.sun_j2000_m.reshape(ahead, K, 3)
-        moons = se.moon_j2000_m.reshape(ahead, K, 3)
-        for i, (a, b) in enumerate(zip(t0s.tolist(), t1s.tolist(), strict=True)):
-            self._d[(EnvironmentCache.key(a), EnvironmentCache.key(b), nsub)] = (
-                np.ascontiguousarray(ms[i]), np.ascontiguousarray(suns[i]), np.ascontiguousarray(moons[i]))
+        se = self.process.env_cache.lookup(stages.reshape(-1))
+        block = (np.ascontiguousarray(se.m_j2000_to_itrf.reshape(ahead, K, 3, 3)),
+                 np.ascontiguousarray(se.sun_j2000_m.reshape(ahead, K, 3)),
+                 np.ascontiguousarray(se.moon_j2000_m.reshape(ahead, K, 3)))
         d = self._d
-        while len(d) > 4 * self.ahead:  # the oldest first (insertion order)
+        k0s = EnvironmentCache.keys(t0s).tolist()
+        k1s = EnvironmentCache.keys(t1s).tolist()
+        for i, (a, b) in enumerate(zip(k0s, k1s, strict=True)):
+            d[(a, b, nsub)] = (block, i)
+        t0n = t0 + span * float(ahead)  # the next prediction at this cadence, as the rows' times
+        self._next = (EnvironmentCache.key(t0n), EnvironmentCache.key(t0n + span), nsub)
+        self._last_j = ahead
+        while len(d) > 4 * self.ahead + ahead:  # the oldest first (insertion order)
             del d[next(iter(d))]
 
 
@@ -99,10 +129,19 @@ class CompiledProcess:
         self.rsw_var = (np.square(np.array(proc.sigma_acc_rsw_m_s2, dtype=np.float64)) if self.rsw
                         else np.zeros(3))
         self.sq_base = np.diag(np.sqrt(np.diagonal(proc.base_noise_cov)))
+        self._ext_span = math.nan  # the last span, s, and its ring-current transition (φ, γ)
+        self._ext = (0.0, 0.0)
 
     def kernel_args(self, t0_s: float, t1_s: float) -> tuple[Any, ...]:
-        """``(layout, φ, γ, nsub, h, ms, suns, moons, grav, hp, fp, ip)`` of the prediction t₀ → t₁ (s):
-        the arguments the prediction kernels take after their state and noise."""
-        nsub, h, ms, suns, moons = self.stages.get(t0_s, t1_s)
-        phi, gam = self.proc.external_transition(t0_s, t1_s) if self.n_ext else (0.0, 0.0)
-        return (self.layout, phi, gam, nsub, h, ms, suns, moons, *self.proc.force_args)
+        """``(layout, φ, γ, nsub, h, j, ms, suns, moons, grav, hp, fp, ip)`` of the prediction t₀ → t₁ (s):
+        the arguments the prediction kernels take after their state and noise; the stage geometry is row
+        ``j`` of ``ms``, ``suns``, ``moons`` (:meth:`StageArrays.get_block`)."""
+        nsub, h, (ms, suns, moons), j = self.stages.get_block(t0_s, t1_s)
+        phi, gam = 0.0, 0.0
+        if self.n_ext:
+            span = float(t1_s) - float(t0_s)
+            if span != self._ext_span:  # the transition depends on the span alone
+                self._ext_span = span
+                self._ext = self.proc.external_transition(t0_s, t1_s)
+            phi, gam = self._ext
+        return (self.layout, phi, gam, nsub, h, j, ms, suns, moons, *self.proc.force_args)
