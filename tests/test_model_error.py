@@ -18,13 +18,13 @@ from hil.estimation.setup import CONSIDER_FALLBACK_SIGMA_NT, build_filter, field
 from hil.geomag.igrf import field_itrf_nT
 from hil.geomag.model_error import (
     NMAX,
+    carried_degrees,
     coefficient_sigma_nT,
     correlation_time_s,
     degree_error_table,
     equivalent_white_sigma_nT,
     interpolation_shape,
     magnitude_sigma_nT,
-    carried_degrees,
     main_field_is_definitive,
     newest_main_field_epoch,
     omission_sigma_nT,
@@ -100,7 +100,8 @@ def test_degrees_a_model_leaves_out_are_missing_whole() -> None:
         actual = math.sqrt(float(np.mean(np.concatenate([g10[n, : n + 1] - g8[n, : n + 1],
                                                           h10[n, 1 : n + 1] - h8[n, 1 : n + 1]]) ** 2)))
         assert s8[n] == pytest.approx(actual, rel=0.2), (n, s8[n], actual)
-        assert s8[n] > 3.0 * coefficient_sigma_nT("IGRF9", 2002.0)[n]  # a degree-13 model: forecast error only
+        # IGRF9 carries degrees 11-13: its error there is a forecast error only
+        assert s8[n] > 3.0 * coefficient_sigma_nT("IGRF9", 2002.0)[n]
 
 
 @pytest.mark.parametrize(("filt", "year"), [("IGRF10", 2006.0), ("IGRF10", 2009.0), ("IGRF8", 2002.0),
