@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from hil.io.geo import j2000_to_itrf_matrices
+from hil.physics.frames import geodetic_from_itrf
 from hil.physics.time import cadence_tags
 
 __all__ = ["FOXGLOVE_TOPICS", "TRAIL_CHUNK", "FoxgloveChannels"]
@@ -90,6 +91,15 @@ class FoxgloveChannels:
         self._u_cache: dict[float, np.ndarray] = {}
         self._u_last: float | None = None
         self._last: tuple[Any, int] | None = None
+        # pieces every message of a kind shares (the SDK's constructors copy what they are given)
+        self._stamp_last: tuple[float, Any] = (math.nan, None)
+        self._colors = {who: fm.Color(r=r, g=g, b=b, a=1.0) for who, (r, g, b) in _COLORS.items()}
+        self._identity = fm.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)
+        self._origin_pose = fm.Pose(position=fm.Vector3(x=0.0, y=0.0, z=0.0), orientation=self._identity)
+        self._zero = fm.Vector3(x=0.0, y=0.0, z=0.0)
+        self._current_size = fm.Vector3(x=2.0e5, y=2.0e5, z=2.0e5)
+        self._known = fm.LocationFixPositionCovarianceType.Known
+        self._unknown = fm.LocationFixPositionCovarianceType.Unknown
 
     def schemas(self) -> list[tuple[str, str, str, bytes]]:
         out = []
@@ -116,25 +126,30 @@ class FoxgloveChannels:
         return self._u_cache[t]
 
     def _stamp(self, t: float) -> Any:
+        """The Foxglove timestamp of the JSON topics at POSIX time ``t`` (the last one kept: the
+        estimate and the truth of a sample share it)."""
         from hil.io.schemas import time_ns
 
-        sec, nsec = divmod(time_ns(t), 1_000_000_000)  # the JSON topics' timestamps
-        return self._fm.Timestamp(sec=sec, nsec=nsec)
+        if self._stamp_last[0] == t:
+            return self._stamp_last[1]
+        sec, nsec = divmod(time_ns(t), 1_000_000_000)
+        stamp = self._fm.Timestamp(sec=sec, nsec=nsec)
+        self._stamp_last = (t, stamp)
+        return stamp
 
-    def _color(self, who: str, a: float = 1.0) -> Any:
-        r, g, b = _COLORS[who]
-        return self._fm.Color(r=r, g=g, b=b, a=a)
+    def _color(self, who: str) -> Any:
+        return self._colors[who]
 
-    def _pose(self, p: Any = (0.0, 0.0, 0.0)) -> Any:
+    def _pose(self, p: Any = None) -> Any:
+        if p is None:
+            return self._origin_pose
         fm = self._fm
         return fm.Pose(position=fm.Vector3(x=float(p[0]), y=float(p[1]), z=float(p[2])),
-                       orientation=fm.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))
+                       orientation=self._identity)
 
     # ------------------------------------------------------------------ records
     def position(self, who: str, t: float, r_j2000_m: Any, log_time_ns: int, p_rr_m2: Any = None) -> None:
         """One position of ``who`` (``estimate`` or ``truth``): LocationFix, its frame, the scene."""
-        from hil.physics.frames import geodetic_from_itrf
-
         fm = self._fm
         r = np.asarray(r_j2000_m, dtype=np.float64)
         u = self._u(t)
@@ -142,22 +157,22 @@ class FoxgloveChannels:
         lat, lon = float(np.degrees(lat_r)), float(np.degrees(lon_r))
         stamp = self._stamp(t)
         cov: list[float] | None = None
-        cov_type = fm.LocationFixPositionCovarianceType.Unknown
+        cov_type = self._unknown
         if p_rr_m2 is not None:
             e = _enu(lat, lon) @ u
             cov = (e @ np.asarray(p_rr_m2, dtype=np.float64) @ e.T).reshape(-1).tolist()
-            cov_type = fm.LocationFixPositionCovarianceType.Known
+            cov_type = self._known
         fix = fm.LocationFix(timestamp=stamp, frame_id=who, latitude=lat, longitude=lon, altitude=float(h),
                              position_covariance=cov, position_covariance_type=cov_type,
                              color=self._color(who))
         self._write(f"/foxglove/location/{who}", log_time_ns, fix.encode())
+        rx, ry, rz = r.tolist()
         tfs = [fm.FrameTransform(timestamp=stamp, parent_frame_id="J2000", child_frame_id=who,
-                                 translation=fm.Vector3(x=float(r[0]), y=float(r[1]), z=float(r[2])),
-                                 rotation=fm.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))]
+                                 translation=fm.Vector3(x=rx, y=ry, z=rz), rotation=self._identity)]
         if who == "estimate":  # one Earth rotation per sample (the truth shares the time)
             qx, qy, qz, qw = _quat_xyzw(u.T)  # ITRF axes in J2000: p_J2000 = Uᵀ p_ITRF
             tfs.insert(0, fm.FrameTransform(timestamp=stamp, parent_frame_id="J2000", child_frame_id="ITRF",
-                                            translation=fm.Vector3(x=0.0, y=0.0, z=0.0),
+                                            translation=self._zero,
                                             rotation=fm.Quaternion(x=qx, y=qy, z=qz, w=qw)))
         self._write("/foxglove/tf", log_time_ns, fm.FrameTransforms(transforms=tfs).encode())
         self._scene(who, stamp, r, log_time_ns)
@@ -200,5 +215,5 @@ class FoxgloveChannels:
         entities.append(fm.SceneEntity(
             timestamp=stamp, frame_id="J2000", id=f"current/{who}",
             spheres=[fm.SpherePrimitive(pose=self._pose(r), color=self._color(who),
-                                        size=fm.Vector3(x=2.0e5, y=2.0e5, z=2.0e5))]))
+                                        size=self._current_size)]))
         self._write("/foxglove/scene", log_time_ns, fm.SceneUpdate(entities=entities).encode())

@@ -36,6 +36,10 @@ __all__ = ["McapSink", "McapReadResult", "read_mcap", "read_topics"]
 
 PROFILE = ""
 LIBRARY = "magnav-hil"
+#: zstd level of the chunks.  Level 1 compresses this project's JSON (mostly covariances: float text)
+#: about twice as fast as the ``mcap`` library's level 3 and, on the shipped 48 h recording, into a
+#: smaller file (ratio ~3.5 against ~3.3).
+ZSTD_LEVEL = 1
 
 
 class McapSink(Sink):
@@ -49,12 +53,16 @@ class McapSink(Sink):
     frames: record ``/can/frames`` (every raw frame; the largest topic).
     metadata: written as an MCAP metadata record ``magnav-hil`` (e.g. scenario name, paths).
     foxglove: also write Foxglove's well-known channels (:mod:`hil.io.foxglove_channels`: Map and 3D).
+    background: compress and write the closed chunks on a worker thread
+        (:class:`~hil.io.mcap_writer.ChunkedMcapWriter`; :meth:`flush` still waits for them).
+    zstd_level: the chunks' compression level (:data:`ZSTD_LEVEL`).
     """
 
     def __init__(self, path: str | Path, *, chunk_size: int = 1 << 20, flush_every_messages: int = 5000,
                  flush_interval_s: float = 2.0, frames: bool = True,
-                 metadata: dict[str, str] | None = None, foxglove: bool = True) -> None:
-        from mcap.writer import CompressionType, Writer
+                 metadata: dict[str, str] | None = None, foxglove: bool = True,
+                 background: bool = True, zstd_level: int = ZSTD_LEVEL) -> None:
+        from hil.io.mcap_writer import ChunkedMcapWriter
 
         self.path = Path(path)
         try:
@@ -62,7 +70,8 @@ class McapSink(Sink):
             self._fh: IO[bytes] = open(self.path, "wb")  # noqa: SIM115 - closed in close()
         except OSError as exc:
             raise TransportError(f"cannot open MCAP output {self.path}: {exc}") from None
-        self._w = Writer(self._fh, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._w = ChunkedMcapWriter(self._fh, chunk_size=chunk_size, background=background,
+                                    zstd_level=zstd_level)
         self._w.start(profile=PROFILE, library=LIBRARY)
         self._channels: dict[str, int] = {}
         for topic, (name, schema) in S.SCHEMAS.items():
@@ -159,7 +168,7 @@ class McapSink(Sink):
         self.write("/estimate/residual", *S.residual_message(rec))
 
     def on_state(self, rec: records.StateRecord) -> None:
-        log_time, msg = S.state_message(rec)
+        log_time, msg = S.state_message(rec, arrays=True)
         self.write("/estimate/state", log_time, msg)
         if self._fox is not None:
             self._fox.position("estimate", rec.t_unix_utc_s, rec.r_j2000_m, log_time, rec.P_rr_m2)

@@ -29,8 +29,8 @@ import datetime as _dt
 import math
 from typing import Any
 
-import msgspec
 import numpy as np
+import orjson
 from numpy.typing import ArrayLike
 
 from hil.estimation.lock import MODES
@@ -212,21 +212,24 @@ def _nums(a: ArrayLike) -> list[Any]:
     return out
 
 
-def _enc_hook(obj: Any) -> Any:
-    """What msgspec does not encode natively: numpy scalars and arrays (as their Python values)."""
+def _default(obj: Any) -> Any:
+    """What orjson does not encode itself: numpy arrays that are not C-contiguous, other numpy values
+    (as their Python values)."""
     if isinstance(obj, (np.generic, np.ndarray)):
         return obj.tolist()
     raise TypeError(f"cannot encode {type(obj).__name__} as JSON")
 
 
-#: One kept encoder for every message: msgspec's (compact UTF-8; floats in their shortest round-trip
-#: form; NaN and ±inf as ``null``, as JSON has no NaN), several times faster than the standard library's.
-_ENCODER = msgspec.json.Encoder(enc_hook=_enc_hook)
+#: orjson's options for every message: numpy arrays encoded in place (no list of Python floats first),
+#: integer keys as strings (as the standard library writes them).
+_OPTIONS = orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS
 
 
 def encode_json(msg: dict[str, Any]) -> bytes:
-    """Compact UTF-8 JSON bytes of a message; any NaN/inf that slipped through becomes ``null``."""
-    return _ENCODER.encode(msg)
+    """Compact UTF-8 JSON bytes of a message (orjson: floats in their shortest round-trip form, so the
+    values read back are those of the standard library's encoding); NaN and ±inf become ``null``, as
+    JSON has no NaN.  A float64 array is encoded as the list of its values, row-major nesting kept."""
+    return orjson.dumps(msg, default=_default, option=_OPTIONS)
 
 
 def _status_flags(status: int) -> list[str]:
@@ -267,14 +270,16 @@ def reject_message(rec: records.RejectRecord) -> tuple[int, dict[str, Any]]:
                         "time_utc": None if rec.t_unix_utc_s is None else iso_utc(rec.t_unix_utc_s)}
 
 
-def state_message(rec: records.StateRecord) -> tuple[int, dict[str, Any]]:
-    """``/estimate/state``."""
+def state_message(rec: records.StateRecord, *, arrays: bool = False) -> tuple[int, dict[str, Any]]:
+    """``/estimate/state``; ``arrays``: the covariance as a flat float64 array (for :func:`encode_json`,
+    which writes it as the same list without making one) instead of a list."""
     t = rec.t_unix_utc_s
+    cov: Any = np.ascontiguousarray(rec.P, dtype=np.float64).reshape(-1) if arrays else _nums(rec.P)
     return time_ns(t), {
         "timestamp": timestamp(t), "epoch_utc": rec.epoch_utc, "time_utc": iso_utc(t), "t_s": rec.t_s,
         "counter": rec.counter, "r_j2000_m": _nums(rec.r_j2000_m), "v_j2000_m_s": _nums(rec.v_j2000_m_s),
         "bstar_m2_kg": _f(rec.bstar_m2_kg), "bias_nT": _nums(rec.bias_nT), "labels": list(rec.labels),
-        "n": int(rec.x.shape[0]), "covariance": _nums(rec.P), "sigma_pos_m": rec.sigma_pos_m,
+        "n": int(rec.x.shape[0]), "covariance": cov, "sigma_pos_m": rec.sigma_pos_m,
         "sigma_vel_m_s": math.sqrt(max(float(np.trace(rec.P_vv_m2_s2)), 0.0)), "acquisition": rec.acquisition,
         "n_updates": rec.n_updates, "n_rejected": rec.n_rejected, "mode": rec.mode}
 
