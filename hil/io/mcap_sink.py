@@ -54,14 +54,16 @@ class McapSink(Sink):
     metadata: written as an MCAP metadata record ``magnav-hil`` (e.g. scenario name, paths).
     foxglove: also write Foxglove's well-known channels (:mod:`hil.io.foxglove_channels`: Map and 3D).
     background: compress and write the closed chunks on a worker thread
-        (:class:`~hil.io.mcap_writer.ChunkedMcapWriter`; :meth:`flush` still waits for them).
+        (:class:`~hil.io.mcap_writer.ChunkedMcapWriter`; :meth:`flush` still waits for them).  Off by
+        default: on the shared 2-core bench machine a 48 h ``hil estimate`` took as long with it
+        (7.36 s against 7.37 s) for more CPU time.
     zstd_level: the chunks' compression level (:data:`ZSTD_LEVEL`).
     """
 
     def __init__(self, path: str | Path, *, chunk_size: int = 1 << 20, flush_every_messages: int = 5000,
                  flush_interval_s: float = 2.0, frames: bool = True,
                  metadata: dict[str, str] | None = None, foxglove: bool = True,
-                 background: bool = True, zstd_level: int = ZSTD_LEVEL) -> None:
+                 background: bool = False, zstd_level: int = ZSTD_LEVEL) -> None:
         from hil.io.mcap_writer import ChunkedMcapWriter
 
         self.path = Path(path)

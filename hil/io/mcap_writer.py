@@ -9,8 +9,9 @@ all indexes, schemas and channels repeated in the summary, statistics, summary o
 no data-section CRC) and ``zstd_level=3`` the file is the one ``mcap.writer.Writer`` writes for the
 same calls (``tests/test_mcap_writer.py`` compares the bytes).
 
-``background=True`` compresses and writes closed chunks on one worker thread (zstd releases the GIL),
-in order; :meth:`flush` and :meth:`finish` wait for it, so what they promise holds as before.
+``background=True`` compresses and writes closed chunks on one worker thread, in order; :meth:`flush`
+and :meth:`finish` wait for it, so what they promise holds as before.  It pays only where a core is free
+for the worker (:class:`hil.io.mcap_sink.McapSink` leaves it off).
 """
 
 from __future__ import annotations
@@ -44,6 +45,7 @@ __all__ = ["ChunkedMcapWriter"]
 #: opcode, record length, channel id, sequence, log time, publish time (the message record's head).
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")
 _MESSAGE_HEAD_BYTES = _MESSAGE_HEAD.size  # 31 = 9 (opcode, length) + 22
+_pack_message_head = _MESSAGE_HEAD.pack
 #: Chunks closed but not yet written that the worker may hold (bounds the memory ahead of the file).
 _MAX_PENDING = 2
 
@@ -143,35 +145,18 @@ class ChunkedMcapWriter:
 
     def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int,
                     sequence: int = 0) -> None:
-        """One message (``log_time``, ``publish_time`` in ns) into the open chunk."""
+        """One message (``log_time``, ``publish_time`` in ns) into the open chunk (its times, counts and
+        the file's statistics are taken from the chunk's index when it closes)."""
         c = self._chunk
         n = len(data)
         idx = c.index.get(channel_id)
         if idx is None:
             c.index[channel_id] = [log_time, c.count]
         else:
-            idx.append(log_time)
-            idx.append(c.count)
-        c.parts.append(_MESSAGE_HEAD.pack(Opcode.MESSAGE, n + 22, channel_id, sequence, log_time,
-                                          publish_time))
-        c.parts.append(data)
+            idx += (log_time, c.count)
+        c.parts += (_pack_message_head(Opcode.MESSAGE, n + 22, channel_id, sequence, log_time, publish_time),
+                    data)
         c.count += _MESSAGE_HEAD_BYTES + n
-        if c.n == 0:
-            c.start_ns = c.end_ns = log_time
-        elif log_time < c.start_ns:
-            c.start_ns = log_time
-        elif log_time > c.end_ns:
-            c.end_ns = log_time
-        c.n += 1
-        if self._n_messages == 0:
-            self._start_ns = self._end_ns = log_time
-        elif log_time < self._start_ns:
-            self._start_ns = log_time
-        elif log_time > self._end_ns:
-            self._end_ns = log_time
-        self._n_messages += 1
-        counts = self._message_counts
-        counts[channel_id] = counts.get(channel_id, 0) + 1
         if c.count > self._chunk_size:
             self._close_chunk()
 
@@ -179,8 +164,23 @@ class ChunkedMcapWriter:
     def _close_chunk(self) -> None:
         """Hand the open chunk (if it holds a message) to the writer of chunks; start a new one."""
         c = self._chunk
-        if c.n == 0:
+        if not c.index:
             return
+        counts = self._message_counts
+        for cid, flat in c.index.items():  # channels in order of their first message, as the library counts
+            times = flat[0::2]
+            c.n += len(times)
+            counts[cid] = counts.get(cid, 0) + len(times)
+            lo, hi = min(times), max(times)
+            if c.n == len(times):
+                c.start_ns, c.end_ns = lo, hi
+            else:
+                c.start_ns, c.end_ns = min(c.start_ns, lo), max(c.end_ns, hi)
+        if self._n_messages == 0:
+            self._start_ns, self._end_ns = c.start_ns, c.end_ns
+        else:
+            self._start_ns, self._end_ns = min(self._start_ns, c.start_ns), max(self._end_ns, c.end_ns)
+        self._n_messages += c.n
         self._n_chunks += 1
         self._chunk = _OpenChunk()
         if self._pool is None:
