@@ -124,6 +124,7 @@ def batch_residuals_kernel(X0, nd, has_b, nsub, h, stage0, ms, suns, moons, grav
         for i in range(n):
             X[p, i] = X0[p, i]
     ri = np.empty((3, N))
+    own = np.arange(N)  # each point's field from its own column of ri, V, W
     V = np.empty((nmax + 2, nmax + 2, N))
     W = np.empty((nmax + 2, nmax + 2, N))
     B = np.empty((3, N))
@@ -144,8 +145,8 @@ def batch_residuals_kernel(X0, nd, has_b, nsub, h, stage0, ms, suns, moons, grav
             for p in range(N):
                 ri[i, p] = Mk[i, 0] * X[p, 0] + Mk[i, 1] * X[p, 1] + Mk[i, 2] * X[p, 2]
         field_points(ri, cb[k], nmax, V, W, B)
-        add_corrections_points(X, V, W, i_corr, ent, cb_rot, i_rot, nmax, B)
-        measurement_points(X, ri, B, Cm[k], i_bias, n_bias_obs, i_ext, axis, qi, vector, Y)
+        add_corrections_points(X, V, W, own, i_corr, ent, cb_rot, i_rot, nmax, B)
+        measurement_points(X, ri, own, B, Cm[k], i_bias, n_bias_obs, i_ext, axis, qi, vector, Y)
         s = sig[k]
         for p in range(N):
             for j in range(m):
