@@ -192,13 +192,18 @@ def test_stage_arrays_equal_the_process_models_geometry(scenario: Scenario) -> N
         dt = 12.0 if k % 7 else 12.0 + 3e-11  # 12 s + rounding: 3 sub-steps of 6 s instead of 2
         if k == 30:
             dt = 60.0
-        nsub, h, ms, suns, moons = stages.get(t, t + dt)
-        n_ref, h_ref, se = proc.stage_environment(t, t + dt)
-        assert (nsub, h) == (n_ref, h_ref)
-        np.testing.assert_array_equal(ms, se.m_j2000_to_itrf)
-        np.testing.assert_array_equal(suns, se.sun_j2000_m)
-        np.testing.assert_array_equal(moons, se.moon_j2000_m)
+        _assert_model_geometry(stages, proc, t, dt)
         t += dt
+
+
+def _assert_model_geometry(stages: Any, proc: Any, t: float, dt: float) -> None:
+    """The stage arrays' geometry of the prediction t → t + dt is the process model's, bit for bit."""
+    nsub, h, ms, suns, moons = stages.get(t, t + dt)
+    n_ref, h_ref, se = proc.stage_environment(t, t + dt)
+    assert (nsub, h) == (n_ref, h_ref)
+    np.testing.assert_array_equal(ms, se.m_j2000_to_itrf)
+    np.testing.assert_array_equal(suns, se.sun_j2000_m)
+    np.testing.assert_array_equal(moons, se.moon_j2000_m)
 
 
 def test_stage_arrays_grow_along_a_regular_cadence(scenario: Scenario) -> None:
@@ -213,14 +218,9 @@ def test_stage_arrays_grow_along_a_regular_cadence(scenario: Scenario) -> None:
     for k in range(70):
         dt = 12.0 if k != 40 else 30.0
         n_before = stages._last_j, stages._next
-        nsub, h, ms, suns, moons = stages.get(t, t + dt)
+        _assert_model_geometry(stages, proc, t, dt)
         if (stages._last_j, stages._next) != n_before:
             sizes.append(stages._last_j)
-        n_ref, h_ref, se = proc.stage_environment(t, t + dt)
-        assert (nsub, h) == (n_ref, h_ref)
-        np.testing.assert_array_equal(ms, se.m_j2000_to_itrf)
-        np.testing.assert_array_equal(suns, se.sun_j2000_m)
-        np.testing.assert_array_equal(moons, se.moon_j2000_m)
         t += dt
     assert sizes[:5] == [3, 6, 12, 12, 12] and sizes[5] == 3  # k = 40 breaks the cadence
 
