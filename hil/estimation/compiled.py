@@ -78,19 +78,8 @@ FloatArray = NDArray[np.float64]
 #: Names accepted by :func:`hil.estimation.setup.build_filter` ``implementation``.
 IMPLEMENTATIONS = ("compiled", "reference")
 
-#: Empty correction tables by model degree (the kernels' arguments when a model has no corrections).
-_NO_CORRECTIONS: dict[int, CorrectionTables] = {}
-
 _EYE3 = np.eye(3)
 _EYE3.setflags(write=False)
-
-
-def _no_corrections(nmax: int) -> CorrectionTables:
-    """The (cached) empty :class:`CorrectionTables` of a field model of degree ``nmax``."""
-    tab = _NO_CORRECTIONS.get(nmax)
-    if tab is None:
-        tab = _NO_CORRECTIONS[nmax] = CorrectionTables(0, 0, None, nmax)
-    return tab
 
 
 def _body_from_itrf(A: FloatArray | None, M: FloatArray) -> FloatArray:
@@ -210,7 +199,7 @@ class CompiledUKF(_CompiledSteps, UnscentedKalmanFilter):
             return super()._measurement_moments(model, t_s, m)
         M, A, cb, _, i_bias, n_obs, i_ext, axis, qi, vector, tab = inputs
         if tab is None:
-            tab = _no_corrections(model.igrf.nmax)
+            tab = CorrectionTables.empty(model.igrf.nmax)
         x = self._x
         n = x.shape[0]
         wts = self.weights(n)
@@ -238,7 +227,7 @@ class CompiledUKF(_CompiledSteps, UnscentedKalmanFilter):
         nmax = model.igrf.nmax
         tabs = self._tables
         if tabs is None or tabs[0] is not tab or tabs[1] != nmax:
-            packed = self._packed_tables(_no_corrections(nmax) if tab is None else tab)
+            packed = self._packed_tables(CorrectionTables.empty(nmax) if tab is None else tab)
             tabs = self._tables = (tab, nmax, packed)
         i_corr, ent_idx, ent_v, cb_rot, i_rot = tabs[2]
         x = self._x

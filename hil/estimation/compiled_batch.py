@@ -54,17 +54,8 @@ __all__ = ["BatchArrays", "batch_residuals_kernel"]
 
 FloatArray = NDArray[np.float64]
 
-#: Empty correction tables by field-model degree (the kernel's arguments for a model without corrections).
-_NO_CORRECTIONS: dict[int, CorrectionTables] = {}
 #: The whitened residual that stands for a non-finite one (as the reference's).
 _NON_FINITE = 1e6
-
-
-def _no_corrections(nmax: int) -> CorrectionTables:
-    tab = _NO_CORRECTIONS.get(nmax)
-    if tab is None:
-        tab = _NO_CORRECTIONS[nmax] = CorrectionTables(0, 0, None, nmax)
-    return tab
 
 
 @njit(cache=True, inline="always")
@@ -235,7 +226,7 @@ class BatchArrays:
         assert first is not None
         (nmax, i_bias, n_obs, i_ext, _, qi, vector, _), axis, tab = first
         if tab is None:
-            tab = _no_corrections(nmax)
+            tab = CorrectionTables.empty(nmax)
         return (nmax, i_bias, n_obs, np.ascontiguousarray(axis, dtype=np.float64), qi, vector, tab.start,
                 tab.entries(), tab.cb_rot, tab.i_rot, M, Cm, cb, y, sig)
 

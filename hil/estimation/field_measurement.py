@@ -169,6 +169,18 @@ class CorrectionTables:
         """``(k, j, i, n, m, v)`` of the unit-coefficient entries."""
         return self.k, self.j, self.i, self.n, self.m, self.v
 
+    @staticmethod
+    def empty(nmax: int) -> CorrectionTables:
+        """The (cached) tables of no corrections for a field model of degree ``nmax``: the kernels'
+        arguments for a model without correction states."""
+        tab = _EMPTY_TABLES.get(nmax)
+        if tab is None:
+            tab = _EMPTY_TABLES[nmax] = CorrectionTables(0, 0, None, nmax)
+        return tab
+
+
+_EMPTY_TABLES: dict[int, CorrectionTables] = {}
+
 
 class _PrepEntry:
     """One sample time's preparation: ``M`` (3, 3), Gauss ``g``, ``h`` (nmax+1, nmax+1), ``cb``, ``cg``."""

@@ -27,6 +27,10 @@ moved on.  How far, per degree n, is measured here from the IGRF series itself (
   1965–2020.  Before a *provisional* newest main field its error enters with the interpolation
   weight of that epoch, w = 1 + (t − T_g)/5 yr.  After T_g only σ_MF (provisional) and the secular
   variation's σ_SV Δt are left.
+* **A degree the model does not carry** (IGRF3 to IGRF8, and every generation's DGRFs to 1995, stop at
+  degree 10; the files hold zeros above) is missing whole: its σ is the field's own RMS coefficient of
+  that degree (:func:`omission_sigma_nT`).  The fit above uses a degree only where both the generation
+  and the reference carry it.
 
 What a σ per coefficient means for the scalar measurement |B| at radius r: with independent
 coefficients of σ_n, the field of degree n has a mean square radial part (n+1)² σ_n² (a/r)^{2n+4} and a
@@ -118,8 +122,9 @@ def degree_error_table() -> dict[str, FloatArray]:
             continue
         seen.append(key)
         t0 = float(m.epochs_yr[-2])
-        carried = carried_degrees(*m.coefficients(t0))
-        power.append(np.where(carried, _rms_by_degree(*m.coefficients(t0)), np.nan))
+        g0, h0 = m.coefficients(t0)
+        carried = carried_degrees(g0, h0)
+        power.append(np.where(carried, _rms_by_degree(g0, h0), np.nan))
         for dt in _DT_YR:
             g1, h1 = m.coefficients(t0 + dt)
             g2, h2 = ref.coefficients(t0 + dt)
@@ -203,14 +208,12 @@ def omission_sigma_nT(model: str, decimal_year: float) -> FloatArray:
     """σ per coefficient of the degrees field model ``model`` leaves out at ``decimal_year``, nT (NMAX + 1,):
     a degree the model does not carry is missing whole, so its error is the field's own RMS coefficient
     of that degree (the mean square over the generations that carry it, at their newest main-field
-    epochs: ``degree_error_table()["field_rms_nT"]``); 0 for the degrees it carries.  IGRF8 to IGRF3 stop at
-    degree 10: at 400 km their degrees 11–13 miss 1.7, 0.96 and 0.64 nT per coefficient."""
+    epochs: ``degree_error_table()["field_rms_nT"]``, 0 at index 0); 0 for the degrees it carries.  IGRF3
+    to IGRF8 stop at degree 10: their degrees 11–13 miss 1.68, 0.93 and 0.63 nT per coefficient."""
     from hil.geomag.shc import load_generation
 
     g, h = load_generation(model).coefficients(float(decimal_year), max_extrapolation_yr=math.inf)
-    missing = ~carried_degrees(g, h)
-    missing[0] = False
-    return np.where(missing, degree_error_table()["field_rms_nT"], 0.0)
+    return np.where(carried_degrees(g, h), 0.0, degree_error_table()["field_rms_nT"])
 
 
 def interpolation_shape(decimal_year: float) -> float:

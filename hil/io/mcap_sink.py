@@ -37,8 +37,7 @@ __all__ = ["McapSink", "McapReadResult", "read_mcap", "read_topics"]
 PROFILE = ""
 LIBRARY = "magnav-hil"
 #: zstd level of the chunks.  Level 1 compresses this project's JSON (mostly covariances: float text)
-#: about twice as fast as the ``mcap`` library's level 3 and, on the shipped 48 h recording, into a
-#: smaller file (ratio ~3.5 against ~3.3).
+#: about twice as fast as the ``mcap`` library's level 3, into a file no larger.
 ZSTD_LEVEL = 1
 
 
@@ -55,8 +54,7 @@ class McapSink(Sink):
     foxglove: also write Foxglove's well-known channels (:mod:`hil.io.foxglove_channels`: Map and 3D).
     background: compress and write the closed chunks on a worker thread
         (:class:`~hil.io.mcap_writer.ChunkedMcapWriter`; :meth:`flush` still waits for them).  Off by
-        default: on the shared 2-core bench machine a 48 h ``hil estimate`` took as long with it
-        (7.36 s against 7.37 s) for more CPU time.
+        default: it pays only where a core is free for the worker.
     zstd_level: the chunks' compression level (:data:`ZSTD_LEVEL`).
     """
 
