@@ -49,10 +49,10 @@ from pathlib import Path
 from typing import Any
 
 from hil.errors import ConfigError, DataError
+from hil.pipeline.sink import Sink
 
-__all__ = ["DEFAULT_WINDOW_H", "ErrorTrack", "error_track", "review_stats", "time_below_h", "plot_errors",
-           "plot_review",
-           "register", "run"]
+__all__ = ["DEFAULT_WINDOW_H", "REVIEW_TOPICS", "ErrorTrack", "ReviewSink", "error_track", "review_stats",
+           "stats_of_topics", "time_below_h", "plot_errors", "plot_review", "register", "run"]
 
 #: The default statistics window, h (the paper's, docs/paper/README.md).
 DEFAULT_WINDOW_H = (20.0, 48.0)
@@ -165,27 +165,46 @@ def _window(t_h: Any, window_h: tuple[float, float]) -> tuple[float, float, str 
     return lo, hi, None
 
 
+#: The topics :func:`review_stats` reads (what :class:`ReviewSink` keeps).
+REVIEW_TOPICS = ("/estimate/error", "/estimate/residual", "/health", "/mag/reject", "/smooth/error")
+
+
 def review_stats(path: str | Path, window_h: tuple[float, float] = DEFAULT_WINDOW_H) -> dict[str, Any]:
     """Error and consistency statistics of an MCAP run (module docstring for every key)."""
-    import numpy as np
-
     from hil.io.mcap_sink import read_mcap
 
-    if window_h[0] >= window_h[1]:
-        raise ConfigError(f"--window-h {window_h[0]:g} {window_h[1]:g}: need A < B", key="window_h")
+    _check_window(window_h)
     p = Path(path)
     if not p.is_file():
         raise ConfigError(f"{p}: no such MCAP file")
-    res = read_mcap(p, {"/estimate/error", "/estimate/residual", "/health", "/mag/reject", "/smooth/error"})
+    res = read_mcap(p, set(REVIEW_TOPICS))
     topics = res.topics
     if not topics.get("/estimate/error"):  # recompute from states and truth (decoding states is slow)
         topics.update(read_mcap(p, {"/estimate/state", "/truth/state"}).topics)
+    return stats_of_topics(topics, window_h, file=str(p), finished=res.finished)
+
+
+def _check_window(window_h: tuple[float, float]) -> None:
+    if window_h[0] >= window_h[1]:
+        raise ConfigError(f"--window-h {window_h[0]:g} {window_h[1]:g}: need A < B", key="window_h")
+
+
+def stats_of_topics(topics: dict[str, list[dict[str, Any]]],
+                    window_h: tuple[float, float] = DEFAULT_WINDOW_H, *, file: str | None = None,
+                    finished: bool = True) -> dict[str, Any]:
+    """:func:`review_stats` of a run's decoded messages by topic (those of :data:`REVIEW_TOPICS`, or
+    ``/estimate/state`` and ``/truth/state`` instead of ``/estimate/error``), as read from its MCAP or
+    kept by a :class:`ReviewSink`; ``file`` and ``finished`` are reported as given."""
+    import numpy as np
+
+    _check_window(window_h)
     resid = topics.get("/estimate/residual") or []
     states = topics.get("/estimate/state") or []
     if not resid and not states and not topics.get("/estimate/error"):
-        raise DataError(f"{p}: no /estimate/residual or /estimate/state messages (not a hil run?)")
+        raise DataError(f"{file or 'the run'}: no /estimate/residual or /estimate/state messages "
+                        "(not a hil run?)")
     health = topics.get("/health") or []
-    out: dict[str, Any] = {"file": str(p), "finished": res.finished}
+    out: dict[str, Any] = {"file": file, "finished": finished}
     track = error_track(topics) if ("/estimate/error" in topics or "/truth/state" in topics) else None
     # time axis for the window: errors if any, else residuals
     t_axis = track.t_h if track is not None and len(track) else np.array([m["t_s"] / 3600.0 for m in resid])
@@ -198,6 +217,42 @@ def review_stats(path: str | Path, window_h: tuple[float, float] = DEFAULT_WINDO
     out.update(_mode_stats(health))
     out.update(_error_stats(track, lo, hi))
     return out
+
+
+class ReviewSink(Sink):
+    """A pipeline sink that keeps, in memory, the messages of :data:`REVIEW_TOPICS` exactly as a run's
+    MCAP holds them (each record through its :mod:`hil.io.schemas` message and JSON encoding, decoded
+    again), so that :func:`stats_of_topics` of :attr:`topics` equals :func:`review_stats` of that MCAP
+    without writing or reading a file.  Put it among the sinks the truth sink feeds
+    (:func:`hil.estimate.estimate` ``extra_sinks``)."""
+
+    def __init__(self) -> None:
+        self.topics: dict[str, list[dict[str, Any]]] = {}
+
+    def _keep(self, topic: str, message: tuple[int, dict[str, Any]]) -> None:
+        from hil.io.schemas import encode_json
+
+        self.topics.setdefault(topic, []).append(json.loads(encode_json(message[1])))
+
+    def on_reject(self, rec: Any) -> None:
+        from hil.io import schemas
+
+        self._keep("/mag/reject", schemas.reject_message(rec))
+
+    def on_residual(self, rec: Any) -> None:
+        from hil.io import schemas
+
+        self._keep("/estimate/residual", schemas.residual_message(rec))
+
+    def on_error(self, rec: Any) -> None:
+        from hil.io import schemas
+
+        self._keep("/estimate/error", schemas.error_message(rec))
+
+    def on_health(self, rec: Any) -> None:
+        from hil.io import schemas
+
+        self._keep("/health", schemas.health_message(rec))
 
 
 def _count(items: list[str]) -> dict[str, int]:

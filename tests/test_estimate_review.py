@@ -15,7 +15,7 @@ from hil.io.frames_source import iter_frames
 from hil.io.mcap_sink import McapSink, read_topics
 from hil.io.truth import TruthSink, TruthTable
 from hil.pipeline import ErrorRecord, Pipeline, Sink
-from hil.review import review_stats, time_below_h
+from hil.review import ReviewSink, review_stats, stats_of_topics, time_below_h
 from hil.scenario import parse_scenario
 
 N = 150  # 10 s apart: 0 … 0.414 h
@@ -45,12 +45,12 @@ def fake_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     write_truth_csv(d / "truth.csv", N)
     sc = parse_scenario(scenario_text())
     table = TruthTable.from_csv(d / "truth.csv")
-    mcap, bare, errs = McapSink(d / "run.mcap"), NoErrors(d / "bare.mcap"), Errors()
-    sinks = [mcap, bare, errs]
+    mcap, bare, errs, kept = McapSink(d / "run.mcap"), NoErrors(d / "bare.mcap"), Errors(), ReviewSink()
+    sinks = [mcap, bare, errs, kept]
     bundle = fake_bundle(dr0_m=(20e3, -15e3, 10e3), sigma_r_m=30e3)
     pipe = Pipeline(bundle, sc, [*sinks, TruthSink(table, sinks)], rx_is_mission_time=True)
     pipe.run(iter_frames(d / "frames.log"))
-    return {"dir": d, "errors": errs.errors}
+    return {"dir": d, "errors": errs.errors, "kept": kept.topics}
 
 
 def test_review_stats_match_the_error_records(fake_run: dict[str, Any]) -> None:
@@ -79,6 +79,17 @@ def test_review_stats_match_the_error_records(fake_run: dict[str, Any]) -> None:
     # default window 20–48 h lies beyond the data: whole arc, and it says so
     d = review_stats(fake_run["dir"] / "run.mcap")
     assert "outside the data" in d["window_note"] and d["n_window"] == len(errs)
+
+
+def test_stats_of_the_messages_kept_in_memory_are_those_of_the_mcap(fake_run: dict[str, Any]) -> None:
+    kept = fake_run["kept"]
+    assert kept["/mag/reject"] and kept["/estimate/residual"] and kept["/estimate/error"] and kept["/health"]
+    for window in ((0.1, 0.3), (0.0, 0.4), (1.0, 2.0)):
+        from_file = review_stats(fake_run["dir"] / "run.mcap", window)
+        assert from_file.pop("file") == str(fake_run["dir"] / "run.mcap")
+        in_memory = stats_of_topics(kept, window)
+        assert in_memory.pop("file") is None
+        assert json.dumps(in_memory, sort_keys=True) == json.dumps(from_file, sort_keys=True)
 
 
 def test_time_below_threshold_rule() -> None:

@@ -21,9 +21,11 @@ realistic filter with Schmidt consider parameters on the degree-1–2 Gauss coef
    truth and sensor sections and the seed only, so the UKF and EKF rows of Table 5, the two bias rows
    of Table 4 and both regimes share one recording per seed (:func:`recording_key`); it is deleted when
    the job that made it is done;
-2. runs :func:`hil.estimate.estimate` — the service's own pipeline — with an MCAP output and a
-   :class:`TrackSink` that keeps the error track in memory;
-3. takes the statistics of :func:`hil.review.review_stats` (the same numbers as ``hil review``) over
+2. runs :func:`hil.estimate.estimate` — the service's own pipeline — with a :class:`TrackSink` that keeps
+   the error track in memory and a :class:`hil.review.ReviewSink` that keeps the messages ``hil review``
+   reads (no MCAP is written);
+3. takes the statistics of :func:`hil.review.review_stats` (the same numbers as ``hil review`` of the
+   run's MCAP, :func:`hil.review.stats_of_topics`) over
    the window 20–48 h (docs/paper/README.md), and where the paper used another window (Table 4: "excluding the
    first 5 h"; Table 3, i = 0: "first 30 h") also over that one (``paper_window``, reported, not judged).
 

@@ -3,9 +3,11 @@ estimate on it and keep its statistics and error track.
 
 The recording comes from ``firmware-sim generate`` in a *subprocess* (the truth models of
 ``firmware_sim`` are never imported into ``hil``, docs/design.md, layer rule 2); each run is
-:func:`hil.estimate.estimate` with an MCAP output and a :class:`TrackSink`, its statistics those of
-:func:`hil.review.review_stats` over the job's windows (h since the epoch).  The smoother runs drive the
-pipeline directly with the filter's history recorded and the unscented RTS smoother over it.
+:func:`hil.estimate.estimate` with a :class:`TrackSink` and a :class:`hil.review.ReviewSink`, its
+statistics those of :func:`hil.review.review_stats` (what ``hil review`` of the run's MCAP gives, here
+from the messages kept in memory, no file written) over the job's windows (h since the epoch).  The
+smoother runs drive the pipeline directly with the filter's history recorded and the unscented RTS
+smoother over it.
 """
 
 from __future__ import annotations
@@ -103,13 +105,14 @@ def _window_mean(t_h: Any, values: Any, window: tuple[float, float]) -> float | 
 Windows = Sequence[tuple[str, tuple[float, float]]]
 
 
-def _stats(mcap: Path, arrays: dict[str, Any], windows: Windows) -> dict[str, Any]:
+def _stats(topics: dict[str, list[dict[str, Any]]], arrays: dict[str, Any], windows: Windows
+           ) -> dict[str, Any]:
     from hil.io.jsonable import to_jsonable
-    from hil.review import review_stats
+    from hil.review import stats_of_topics
 
     out: dict[str, Any] = {}
     for name, win in windows:
-        s = review_stats(mcap, win)
+        s = stats_of_topics(topics, win)
         s.pop("file", None)
         s["sigma_pos_mean_km"] = _window_mean(arrays["t_h"], arrays["sigma_pos_km"], win)
         out[name] = to_jsonable(s)
@@ -189,6 +192,7 @@ def _run_record(spec: RunSpec) -> dict[str, Any]:
 
 def _one_run(spec: RunSpec, rec_dir: Path, work: Path) -> dict[str, Any]:
     from hil.estimate import estimate
+    from hil.review import ReviewSink
     from hil.scenario import parse_scenario
 
     res = _run_record(spec)
@@ -205,19 +209,18 @@ def _one_run(spec: RunSpec, rec_dir: Path, work: Path) -> dict[str, Any]:
         sc_file.unlink(missing_ok=True)
         res["wall_s"] = time.perf_counter() - t0
         return res
-    mcap = work / f"{spec.tag}.mcap"
     track = TrackSink()
+    review = ReviewSink()
     try:
-        est = estimate(rec_dir, scenario_path=sc_file, mcap_path=mcap, rrd_path=None, progress=None,
-                       extra_sinks=(track,))
+        est = estimate(rec_dir, scenario_path=sc_file, mcap_path=None, rrd_path=None, progress=None,
+                       extra_sinks=(track, review))
         arrays = track.arrays()
-        res["stats"] = _stats(mcap, arrays, spec.windows)
+        res["stats"] = _stats(review.topics, arrays, spec.windows)
         res["estimate_wall_s"] = est.wall_time_s
         res["counters"] = est.summary.get("counters", {})
         res["transitions"] = est.summary.get("transitions", [])
         res["track_file"] = _save_track(work, spec.tag, arrays)
     finally:
-        mcap.unlink(missing_ok=True)
         sc_file.unlink(missing_ok=True)
     res["wall_s"] = time.perf_counter() - t0
     return res
