@@ -24,6 +24,8 @@ from hil.geomag.igrf import (
     field_itrf_nT,
     field_spherical_nT,
     magnitude_and_gradient_itrf,
+    prepare_field,
+    prepare_field_many,
     prepare_synthesis,
 )
 from hil.geomag.shc import available_generations, decimal_year, load_generation, read_shc
@@ -333,3 +335,16 @@ def test_igrf_model_front_door() -> None:
         IGRFModel("IGRF10", nmax=14)
     with pytest.raises(DataError):
         m.field_itrf_nT(p, 1899.0)
+
+
+def test_field_coefficients_of_many_dates_in_one_call_are_those_of_each_date() -> None:
+    """prepare_field_many (the per-sample cache's batch) gives each date's prepare_field, bit for bit."""
+    gen = load_generation("IGRF9")
+    g, h = gen.coefficients(np.array([2000.0, 2001.37, 2003.9]))
+    for nmax in (10, 13):
+        k = nmax + 1
+        g_k, h_k = np.ascontiguousarray(g[:, :k, :k]), np.ascontiguousarray(h[:, :k, :k])
+        many = prepare_field_many(g_k, h_k, nmax)
+        assert many.shape == (3, 3, 2, nmax + 2, nmax + 2)
+        for j in range(3):
+            assert np.array_equal(many[j], prepare_field(g_k[j], h_k[j], nmax))

@@ -25,8 +25,9 @@ their synthesis coefficients: the field part ``cb`` (:func:`hil.geomag.igrf.prep
 the gradient part ``cg`` (:func:`hil.geomag.igrf.prepare_synthesis`) only when a Jacobian is asked
 for (EKF).  Like the environment cache, a miss at a regular cadence prepares the Gauss coefficients
 of the next ``_PREP_AHEAD`` sample times (t + j·Δt, Δt the last sample interval) in one vectorised
-interpolation; every value depends on the sample time alone (the coefficient interpolation is
-elementwise, so a batch gives the same bits as one date), never on the order of requests.
+interpolation, and their ``cb`` in one call (:func:`hil.geomag.igrf.prepare_field_many`); every
+value depends on the sample time alone (the coefficient interpolation is elementwise, so a batch
+gives the same bits as one date), never on the order of requests.
 
 Attitude binding: the attitude changes per sample, the model object does not.
 ``model.for_sample(q_body_from_j2000)`` returns a shallow copy bound to that attitude (sharing the
@@ -70,6 +71,7 @@ from hil.geomag.igrf import (
     field_gradient_at_point,
     field_itrf_nT,
     prepare_field,
+    prepare_field_many,
     prepare_synthesis,
 )
 from hil.geomag.low_degree import unit_coefficient_entries, unit_coefficient_fields_itrf_nT
@@ -251,12 +253,14 @@ class _SamplePrep:
             se = model.env_cache.lookup(times, period_s=self.period)
             g_all, h_all = igrf.shc.coefficients(se.decimal_year, igrf.max_extrapolation_yr)
         self.ahead.clear()
+        g_k = np.ascontiguousarray(g_all[:, :k, :k])
+        h_k = np.ascontiguousarray(h_all[:, :k, :k])
+        cb_all = prepare_field_many(g_k, h_k, igrf.nmax)  # every time's field coefficients in one call
         for j, tj in enumerate(times.tolist()):
             kj = EnvironmentCache.key(tj)
             if kj not in self.done and kj not in self.ahead:
-                self.ahead[kj] = _PrepEntry(np.ascontiguousarray(se.m_j2000_to_itrf[j]),
-                                            np.ascontiguousarray(g_all[j, :k, :k]),
-                                            np.ascontiguousarray(h_all[j, :k, :k]))
+                e = self.ahead[kj] = _PrepEntry(np.ascontiguousarray(se.m_j2000_to_itrf[j]), g_k[j], h_k[j])
+                e.cb = cb_all[j]
 
 
 class FieldMeasurementModel:

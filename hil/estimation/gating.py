@@ -239,9 +239,12 @@ class StepDetector:
 
     def statistic(self) -> float:
         """T = max over components of |Σ z| / √N over the current window (0 when empty)."""
-        if not self._z:
+        zs = self._z
+        if not zs:
             return 0.0
-        return max(abs(sum(col)) for col in zip(*self._z, strict=True)) / math.sqrt(len(self._z))
+        if len(zs[0]) == 1:  # a scalar measurement: the one column's sum, without the max over columns
+            return abs(sum(next(zip(*zs, strict=True)))) / math.sqrt(len(zs))
+        return max(abs(sum(col)) for col in zip(*zs, strict=True)) / math.sqrt(len(zs))
 
     def observe(self, z: FloatArray) -> bool:
         """Add one accepted-by-the-gate sample's whitened innovation ``z`` (m,); True = reject it."""
@@ -250,7 +253,8 @@ class StepDetector:
             self._z.clear()
             self._hold = 0
             return False
-        self._z.append(np.asarray(z, dtype=np.float64).reshape(-1).tolist())
+        self._z.append(z.tolist() if type(z) is np.ndarray and z.dtype == np.float64 and z.ndim == 1
+                       else np.asarray(z, dtype=np.float64).reshape(-1).tolist())
         if len(self._z) > cfg.window:
             del self._z[0]
         t = self.statistic()

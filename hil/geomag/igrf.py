@@ -75,6 +75,7 @@ __all__ = [
     "magnitude_and_gradient_itrf",
     "prepare_synthesis",
     "prepare_field",
+    "prepare_field_many",
     "field_at_point",
     "field_gradient_at_point",
     "solid_harmonics",
@@ -159,6 +160,17 @@ def prepare_field(g, h, nmax):  # pragma: no cover - compiled
                 cb[i, 0, n, m] = -tmpc[n, m]
                 cb[i, 1, n, m] = -tmps[n, m]
     return cb
+
+
+@njit(cache=True)
+def prepare_field_many(g_all, h_all, nmax):  # pragma: no cover - compiled
+    """:func:`prepare_field` of J coefficient sets ``g_all``, ``h_all`` (J, ≥nmax+1, ≥nmax+1) in one call:
+    ``cb`` (J, 3, 2, nmax+2, nmax+2), row j that of set j (the same operations)."""
+    J = g_all.shape[0]
+    out = np.empty((J, 3, 2, nmax + 2, nmax + 2))
+    for j in range(J):
+        out[j] = prepare_field(g_all[j], h_all[j], nmax)
+    return out
 
 
 @njit(cache=True)
