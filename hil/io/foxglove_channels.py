@@ -16,6 +16,9 @@ Foxglove's Map and 3D panels read them as they read the SDK's own recordings.  T
                                                            the current positions
 
 The ITRF rotation is the display one of :mod:`hil.io.geo` (UT1 − UTC and polar motion taken as 0).
+Positions are queued (:meth:`FoxgloveChannels.position`) and built in blocks (:meth:`~FoxgloveChannels.take`):
+the geometry of a block (ITRF positions, geodetic coordinates, ENU covariances) is one vectorised
+computation over ``(N, 3)`` arrays, the messages are then built one by one in the order queued.
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ from hil.io.geo import j2000_to_itrf_matrices
 from hil.physics.frames import geodetic_from_itrf
 from hil.physics.time import cadence_tags
 
-__all__ = ["FOXGLOVE_TOPICS", "TRAIL_CHUNK", "FoxgloveChannels"]
+__all__ = ["FOXGLOVE_TOPICS", "TRAIL_CHUNK", "FoxgloveChannels", "enu_matrices"]
 
 #: topic → foxglove message class name.
 FOXGLOVE_TOPICS: dict[str, str] = {
@@ -67,15 +70,23 @@ def _quat_xyzw(m: np.ndarray) -> tuple[float, float, float, float]:
     return x, y, z, w
 
 
-def _enu(lat_deg: float, lon_deg: float) -> np.ndarray:
-    """Rows: east, north, up unit vectors in ITRF at a geodetic latitude/longitude."""
-    la, lo = np.radians(lat_deg), np.radians(lon_deg)
+def enu_matrices(lat_deg: Any, lon_deg: Any) -> np.ndarray:
+    """Rows: east, north, up unit vectors in ITRF at geodetic latitudes/longitudes (deg), ``(N,)`` each →
+    ``(N, 3, 3)``."""
+    la = np.radians(np.asarray(lat_deg, dtype=np.float64))
+    lo = np.radians(np.asarray(lon_deg, dtype=np.float64))
     sl, cl, so, co = np.sin(la), np.cos(la), np.sin(lo), np.cos(lo)
-    return np.array([[-so, co, 0.0], [-sl * co, -sl * so, cl], [cl * co, cl * so, sl]])
+    out = np.empty(la.shape + (3, 3))
+    out[..., 0, 0], out[..., 0, 1], out[..., 0, 2] = -so, co, 0.0
+    out[..., 1, 0], out[..., 1, 1], out[..., 1, 2] = -sl * co, -sl * so, cl
+    out[..., 2, 0], out[..., 2, 1], out[..., 2, 2] = cl * co, cl * so, sl
+    return out
 
 
 class FoxgloveChannels:
-    """Builds the Foxglove messages of a run; ``write(topic, log_time_ns, data)`` adds one encoded message.
+    """Builds the Foxglove messages of a run: :meth:`position` queues one, :meth:`take` returns the
+    queued ones' messages; ``write(topic, log_time_ns, data)`` adds one encoded message (the last
+    strips, :meth:`finish`).
 
     ``schemas()`` lists ``(topic, schema name, schema encoding, schema data)`` for registration.
     """
@@ -91,6 +102,7 @@ class FoxgloveChannels:
         self._u_cache: dict[float, np.ndarray] = {}
         self._u_last: float | None = None
         self._last: tuple[Any, int] | None = None
+        self._queue: list[tuple[str, float, np.ndarray, int, np.ndarray | None]] = []
         # pieces every message of a kind shares (the SDK's constructors copy what they are given)
         self._stamp_last: tuple[float, Any] = (math.nan, None)
         self._colors = {who: fm.Color(r=r, g=g, b=b, a=1.0) for who, (r, g, b) in _COLORS.items()}
@@ -149,23 +161,54 @@ class FoxgloveChannels:
 
     # ------------------------------------------------------------------ records
     def position(self, who: str, t: float, r_j2000_m: Any, log_time_ns: int, p_rr_m2: Any = None) -> None:
-        """One position of ``who`` (``estimate`` or ``truth``): LocationFix, its frame, the scene."""
+        """Queue one position of ``who`` (``estimate`` or ``truth``) at POSIX time ``t``: J2000 ``r`` (m),
+        with the position covariance ``p_rr_m2`` (J2000, m²) for the estimate.  Its three messages
+        (LocationFix, its frame, the scene) are built by :meth:`take`, in the order queued."""
+        self._queue.append((who, t, np.asarray(r_j2000_m, dtype=np.float64), log_time_ns,
+                            None if p_rr_m2 is None else np.asarray(p_rr_m2, dtype=np.float64)))
+
+    def __len__(self) -> int:
+        """Positions queued and not yet taken."""
+        return len(self._queue)
+
+    def take(self) -> list[list[tuple[str, int, bytes]]]:
+        """The messages of the queued positions, ``(topic, log_time_ns, data)`` three a position, in the
+        order queued (the queue is emptied).
+
+        The geometry of the whole queue is one vectorised computation: the ITRF positions
+        ``U @ r`` (stacked matmul), :func:`~hil.physics.frames.geodetic_from_itrf` over them and
+        the covariances in ENU, ``E P Eᵀ`` with ``E = ENU(φ, λ) U``; each element is the same
+        arithmetic as for a single position, so the messages are those of a queue of one."""
+        queue, self._queue = self._queue, []
+        if not queue:
+            return []
+        u = np.stack([self._u(item[1]) for item in queue])
+        r = np.stack([item[2] for item in queue])
+        lat_r, lon_r, h = geodetic_from_itrf(np.matmul(u, r[:, :, None])[:, :, 0])
+        lat, lon = np.degrees(lat_r), np.degrees(lon_r)
+        p_rr = {k: item[4] for k, item in enumerate(queue) if item[4] is not None}
+        with_cov = list(p_rr)
+        covs: dict[int, list[float]] = {}
+        if with_cov:
+            e = np.matmul(enu_matrices(lat[with_cov], lon[with_cov]), u[with_cov])
+            p = np.stack(list(p_rr.values()))
+            c = np.matmul(np.matmul(e, p), np.swapaxes(e, -1, -2)).reshape(len(with_cov), 9)
+            covs = dict(zip(with_cov, c.tolist(), strict=True))
+        out = []
+        for k, ((who, t, rk, log_time_ns, _), lat_k, lon_k, h_k) in enumerate(
+                zip(queue, lat.tolist(), lon.tolist(), h.tolist(), strict=True)):
+            out.append(self._messages(who, t, rk, u[k], log_time_ns, lat_k, lon_k, h_k, covs.get(k)))
+        return out
+
+    def _messages(self, who: str, t: float, r: np.ndarray, u: np.ndarray, log_time_ns: int, lat: float,
+                  lon: float, h: float, cov: list[float] | None) -> list[tuple[str, int, bytes]]:
+        """The three messages of one position: its sub-satellite point (deg, m), the ENU covariance."""
         fm = self._fm
-        r = np.asarray(r_j2000_m, dtype=np.float64)
-        u = self._u(t)
-        lat_r, lon_r, h = geodetic_from_itrf(u @ r)
-        lat, lon = float(np.degrees(lat_r)), float(np.degrees(lon_r))
         stamp = self._stamp(t)
-        cov: list[float] | None = None
-        cov_type = self._unknown
-        if p_rr_m2 is not None:
-            e = _enu(lat, lon) @ u
-            cov = (e @ np.asarray(p_rr_m2, dtype=np.float64) @ e.T).reshape(-1).tolist()
-            cov_type = self._known
-        fix = fm.LocationFix(timestamp=stamp, frame_id=who, latitude=lat, longitude=lon, altitude=float(h),
-                             position_covariance=cov, position_covariance_type=cov_type,
+        fix = fm.LocationFix(timestamp=stamp, frame_id=who, latitude=lat, longitude=lon, altitude=h,
+                             position_covariance=cov,
+                             position_covariance_type=self._unknown if cov is None else self._known,
                              color=self._color(who))
-        self._write(f"/foxglove/location/{who}", log_time_ns, fix.encode())
         rx, ry, rz = r.tolist()
         tfs = [fm.FrameTransform(timestamp=stamp, parent_frame_id="J2000", child_frame_id=who,
                                  translation=fm.Vector3(x=rx, y=ry, z=rz), rotation=self._identity)]
@@ -174,8 +217,9 @@ class FoxgloveChannels:
             tfs.insert(0, fm.FrameTransform(timestamp=stamp, parent_frame_id="J2000", child_frame_id="ITRF",
                                             translation=self._zero,
                                             rotation=fm.Quaternion(x=qx, y=qy, z=qz, w=qw)))
-        self._write("/foxglove/tf", log_time_ns, fm.FrameTransforms(transforms=tfs).encode())
-        self._scene(who, stamp, r, log_time_ns)
+        return [(f"/foxglove/location/{who}", log_time_ns, fix.encode()),
+                ("/foxglove/tf", log_time_ns, fm.FrameTransforms(transforms=tfs).encode()),
+                ("/foxglove/scene", log_time_ns, self._scene(who, stamp, r, log_time_ns))]
 
     def _strip(self, who: str, stamp: Any) -> Any:
         fm = self._fm
@@ -190,7 +234,9 @@ class FoxgloveChannels:
                                     points=[fm.Point3(x=p[0], y=p[1], z=p[2]) for p in trail])])
 
     def finish(self) -> None:
-        """Write the orbits' last, partial strips."""
+        """Write the orbits' last, partial strips (after :meth:`take` of every queued position)."""
+        if self._queue:
+            raise RuntimeError("FoxgloveChannels.finish: positions still queued (take them first)")
         if self._last is None:
             return
         stamp, log_time_ns = self._last
@@ -198,7 +244,7 @@ class FoxgloveChannels:
         if entities:
             self._write("/foxglove/scene", log_time_ns, self._fm.SceneUpdate(entities=entities).encode())
 
-    def _scene(self, who: str, stamp: Any, r: np.ndarray, log_time_ns: int) -> None:
+    def _scene(self, who: str, stamp: Any, r: np.ndarray, log_time_ns: int) -> bytes:
         fm = self._fm
         self._last = (stamp, log_time_ns)
         entities = []
@@ -216,4 +262,4 @@ class FoxgloveChannels:
             timestamp=stamp, frame_id="J2000", id=f"current/{who}",
             spheres=[fm.SpherePrimitive(pose=self._pose(r), color=self._color(who),
                                         size=self._current_size)]))
-        self._write("/foxglove/scene", log_time_ns, fm.SceneUpdate(entities=entities).encode())
+        return bytes(fm.SceneUpdate(entities=entities).encode())

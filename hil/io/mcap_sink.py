@@ -15,6 +15,11 @@ without summary and footer: :func:`read_topics` then falls back to a streaming r
 (``NonSeekingReader``, file order) that yields every message of the completed chunks and stops at
 the torn end.  A clean :meth:`close` (SIGINT/SIGTERM in ``hil serve``) writes the summary.
 
+The Foxglove positions are built in blocks (:meth:`FoxgloveChannels.take`, one vectorised geometry
+for up to :data:`FOX_BLOCK` positions): the messages after a queued position are held in order and
+written when its block is built, at the latest at the next flush, so the file holds the same
+messages in the same order, with the same chunks, as when each is written at once.
+
     >>> sink = McapSink("run.mcap")                       # doctest: +SKIP
     >>> pipeline = Pipeline(bundle, scenario, [sink])     # doctest: +SKIP
     >>> read_topics("run.mcap")["/estimate/state"][0]["r_j2000_m"]   # doctest: +SKIP
@@ -39,6 +44,10 @@ LIBRARY = "magnav-hil"
 #: zstd level of the chunks.  Level 1 compresses this project's JSON (mostly covariances: float text)
 #: about twice as fast as the ``mcap`` library's level 3, into a file no larger.
 ZSTD_LEVEL = 1
+#: Foxglove positions built together (:meth:`FoxgloveChannels.take`): the messages after a queued one
+#: are held until its block is built, at the latest at this many positions or at a flush.
+FOX_BLOCK = 512
+_FLUSH = object()
 
 
 class McapSink(Sink):
@@ -84,6 +93,8 @@ class McapSink(Sink):
             from hil.io.foxglove_channels import FoxgloveChannels
 
             self._fox = FoxgloveChannels(self._write_raw)
+            self._fox_topics = {who: (f"/foxglove/location/{who}", "/foxglove/tf", "/foxglove/scene")
+                                for who in ("estimate", "truth")}
             for topic, name, encoding, data in self._fox.schemas():
                 sid = self._w.register_schema(name=name, encoding=encoding, data=data)
                 self._channels[topic] = self._w.register_channel(topic=topic, message_encoding=encoding,
@@ -97,14 +108,19 @@ class McapSink(Sink):
         self.n_flushes = 0
         self._since_flush = 0
         self._t_flush = time.monotonic()
+        self._release_due = False
         self._seq = 0
         self._closed = False
+        #: messages held behind a queued Foxglove position (``None``: one of its messages, ``_FLUSH``: a
+        #: flush due there); None while no position is queued
+        self._held: list[Any] | None = None
 
     # --------------------------------------------------------------- writing
     def add_json_topic(self, topic: str, schema_name: str, schema: dict[str, Any]) -> None:
         """Register one more JSON topic (with its jsonschema) beside those of :mod:`hil.io.schemas`."""
         if topic in self._channels:
             return
+        self._release()  # the schema and channel records after the messages written so far
         sid = self._w.register_schema(name=schema_name, encoding="jsonschema",
                                       data=json.dumps(schema, ensure_ascii=False).encode())
         self._channels[topic] = self._w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
@@ -114,37 +130,94 @@ class McapSink(Sink):
         self._write_raw(topic, log_time_ns, S.encode_json(message))
 
     def _write_raw(self, topic: str, log_time_ns: int, data: bytes) -> None:
-        """Add one encoded message to ``topic``."""
+        """Add one encoded message to ``topic`` (held, in order, behind a queued Foxglove position)."""
         if self._closed:
             return
+        if self._held is None:
+            self._add(topic, log_time_ns, data)
+        else:
+            self._held.append((topic, log_time_ns, data))
+        self._count(topic)
+        if self._release_due:
+            self._release()
+
+    def _add(self, topic: str, log_time_ns: int, data: bytes) -> None:
+        """One message into the writer, the next of the file (its sequence number)."""
         self._seq += 1
         try:
             self._w.add_message(self._channels[topic], log_time=log_time_ns, data=data,
                                 publish_time=log_time_ns, sequence=self._seq)
         except OSError as exc:
             raise TransportError(f"MCAP write to {self.path} failed: {exc}") from None
+
+    def _count(self, topic: str) -> None:
+        """Count one message; at the flush cadence (module docstring) flush after it: now, or where it
+        falls among the held messages when they are written."""
         self.counts[topic] = self.counts.get(topic, 0) + 1
         self._since_flush += 1
         if self._since_flush >= self.flush_every_messages or \
                 time.monotonic() - self._t_flush >= self.flush_interval_s:
-            self.flush()
+            if self._held is None:
+                self._flush_writer()
+            else:
+                self._held.append(_FLUSH)
+                self._release_due = True
+            self._flushed()
+
+    def _position(self, who: str, t: float, r: Any, log_time_ns: int, p_rr: Any = None) -> None:
+        """Queue a Foxglove position (:meth:`FoxgloveChannels.position`); the messages after it are held
+        until its block is built (:meth:`_release`: at a flush, or at :data:`FOX_BLOCK` positions)."""
+        assert self._fox is not None
+        self._fox.position(who, t, r, log_time_ns, p_rr)
+        if self._held is None:
+            self._held = []
+        for topic in self._fox_topics[who]:  # its three messages, counted now
+            self._held.append(None)
+            self._count(topic)
+        if self._release_due or len(self._fox) >= FOX_BLOCK:
+            self._release()
+
+    def _release(self) -> None:
+        """Build the queued Foxglove positions (one vectorised block) and write every held message in
+        order, flushing where a flush fell due."""
+        held, self._held = self._held, None
+        self._release_due = False
+        if held is None:
+            return
+        assert self._fox is not None
+        fox = iter([m for position in self._fox.take() for m in position])
+        for item in held:
+            if item is None:
+                self._add(*next(fox))
+            elif item is _FLUSH:
+                self._flush_writer()
+            else:
+                self._add(*item)
+
+    def _flush_writer(self) -> None:
+        try:
+            self._w.flush()
+        except OSError as exc:
+            raise TransportError(f"MCAP flush of {self.path} failed: {exc}") from None
+
+    def _flushed(self) -> None:
+        self.n_flushes += 1
+        self._since_flush = 0
+        self._t_flush = time.monotonic()
 
     def flush(self) -> None:
         """Close the current chunk and flush the file: everything so far survives a SIGKILL."""
         if self._closed:
             return
-        try:
-            self._w.flush()
-        except OSError as exc:
-            raise TransportError(f"MCAP flush of {self.path} failed: {exc}") from None
-        self.n_flushes += 1
-        self._since_flush = 0
-        self._t_flush = time.monotonic()
+        self._release()
+        self._flush_writer()
+        self._flushed()
 
     def close(self) -> None:
         """Write the summary and footer (``finish``) and close the file.  Idempotent."""
         if self._closed:
             return
+        self._release()
         if self._fox is not None:
             self._fox.finish()
         self._closed = True
@@ -171,13 +244,13 @@ class McapSink(Sink):
         log_time, msg = S.state_message(rec, arrays=True)
         self.write("/estimate/state", log_time, msg)
         if self._fox is not None:
-            self._fox.position("estimate", rec.t_unix_utc_s, rec.r_j2000_m, log_time, rec.P_rr_m2)
+            self._position("estimate", rec.t_unix_utc_s, rec.r_j2000_m, log_time, rec.P_rr_m2)
 
     def on_truth(self, rec: records.TruthRecord) -> None:
         log_time, msg = S.truth_message(rec)
         self.write("/truth/state", log_time, msg)
         if self._fox is not None:
-            self._fox.position("truth", rec.t_unix_utc_s, rec.r_j2000_m, log_time)
+            self._position("truth", rec.t_unix_utc_s, rec.r_j2000_m, log_time)
 
     def on_error(self, rec: records.ErrorRecord) -> None:
         self.write("/estimate/error", *S.error_message(rec))
