@@ -33,6 +33,7 @@ import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -121,12 +122,34 @@ class TruthTable:
         return r, v, True
 
 
+try:  # the kernel np.linalg.solve calls for one right-hand side (LAPACK dgesv), without its checks
+    from numpy.linalg import _umath_linalg
+
+    _SOLVE1: Any = _umath_linalg.solve1
+except (ImportError, AttributeError):  # pragma: no cover - another numpy layout
+    _SOLVE1 = None
+
+
 def _quad(d: FloatArray, P: FloatArray) -> float:
     """dᵀ P⁻¹ d by a linear solve (P is a filter covariance: symmetric positive definite); NaN if singular."""
     try:
         return float(d @ np.linalg.solve(P, d))
     except np.linalg.LinAlgError:
         return math.nan
+
+
+def _quads(dr: FloatArray, P_rr: FloatArray, d6: FloatArray | None,
+           P6: FloatArray | None) -> tuple[float, float]:
+    """:func:`_quad` of (``dr``, ``P_rr``) and of (``d6``, ``P6``) (NaN without ``d6``), by the kernel of
+    ``np.linalg.solve`` itself: the same LAPACK solve of the same arrays, so the same bits, at a
+    quarter of the cost (np.linalg.solve's checks and error state are most of its ~3.5 µs on a
+    3×3).  A singular matrix gives NaN (dgesv's NaN solution, as np.linalg.solve raises there)."""
+    if _SOLVE1 is None:  # pragma: no cover - another numpy layout
+        return _quad(dr, P_rr), math.nan if d6 is None or P6 is None else _quad(d6, P6)
+    with np.errstate(invalid="ignore"):
+        q_pos = float(dr @ _SOLVE1(P_rr, dr, signature="dd->d"))
+        q = math.nan if d6 is None or P6 is None else float(d6 @ _SOLVE1(P6, d6, signature="dd->d"))
+    return q_pos, q
 
 
 def _rsw_rows(r: FloatArray, v: FloatArray) -> FloatArray:
@@ -151,12 +174,10 @@ def state_error(state: StateRecord, r_true_m: FloatArray, v_true_m_s: FloatArray
     rsw_km = (M @ dr) / 1000.0
     var_rsw = np.einsum("ij,jk,ik->i", M, state.P_rr_m2, M)  # diag(M P_rr Mᵀ)
     sig3_km = 3.0 * np.sqrt(np.maximum(var_rsw, 0.0)) / 1000.0
-    nees_pos = _quad(dr, state.P_rr_m2)
-    if state.P.shape[0] >= 6:
-        # r, v occupy the first six states of every layout (hil.estimation.state_layout)
-        nees = _quad(np.concatenate([dr, dv]), state.P[:6, :6])
-    else:
-        nees = math.nan
+    # r, v occupy the first six states of every layout (hil.estimation.state_layout)
+    six = state.P.shape[0] >= 6
+    nees_pos, nees = _quads(dr, state.P_rr_m2, np.concatenate([dr, dv]) if six else None,
+                            state.P[:6, :6] if six else None)
     return ErrorRecord(state.t_unix_utc_s, state.t_s, math.sqrt(float(dr @ dr)) / 1000.0, rsw_km, sig3_km,
                        nees_pos, nees, math.sqrt(float(dv @ dv)), state.acquisition,
                        getattr(state, "mode", "acquiring" if state.acquisition else "tracking"))
