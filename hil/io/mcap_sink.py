@@ -133,36 +133,41 @@ class McapSink(Sink):
         """Add one encoded message to ``topic`` (held, in order, behind a queued Foxglove position)."""
         if self._closed:
             return
-        if self._held is None:
-            self._add(topic, log_time_ns, data)
+        held = self._held
+        if held is None:
+            self._seq += 1
+            try:
+                self._w.add_message(self._channels[topic], log_time_ns, data, log_time_ns, self._seq)
+            except OSError as exc:
+                raise TransportError(f"MCAP write to {self.path} failed: {exc}") from None
         else:
-            self._held.append((topic, log_time_ns, data))
-        self._count(topic)
+            held.append((topic, log_time_ns, data))
+        counts = self.counts
+        counts[topic] = counts.get(topic, 0) + 1
+        self._since_flush += 1
+        if self._since_flush >= self.flush_every_messages or \
+                time.monotonic() - self._t_flush >= self.flush_interval_s:
+            self._cadence_flush()
         if self._release_due:
             self._release()
 
-    def _add(self, topic: str, log_time_ns: int, data: bytes) -> None:
-        """One message into the writer, the next of the file (its sequence number)."""
-        self._seq += 1
-        try:
-            self._w.add_message(self._channels[topic], log_time=log_time_ns, data=data,
-                                publish_time=log_time_ns, sequence=self._seq)
-        except OSError as exc:
-            raise TransportError(f"MCAP write to {self.path} failed: {exc}") from None
-
     def _count(self, topic: str) -> None:
-        """Count one message; at the flush cadence (module docstring) flush after it: now, or where it
-        falls among the held messages when they are written."""
+        """Count one message (a queued position's); at the flush cadence, flush after it."""
         self.counts[topic] = self.counts.get(topic, 0) + 1
         self._since_flush += 1
         if self._since_flush >= self.flush_every_messages or \
                 time.monotonic() - self._t_flush >= self.flush_interval_s:
-            if self._held is None:
-                self._flush_writer()
-            else:
-                self._held.append(_FLUSH)
-                self._release_due = True
-            self._flushed()
+            self._cadence_flush()
+
+    def _cadence_flush(self) -> None:
+        """The flush the cadence asks for after the last message (module docstring): now, or where
+        it falls among the held messages when they are written."""
+        if self._held is None:
+            self._flush_writer()
+        else:
+            self._held.append(_FLUSH)
+            self._release_due = True
+        self._flushed()
 
     def _position(self, who: str, t: float, r: Any, log_time_ns: int, p_rr: Any = None) -> None:
         """Queue a Foxglove position (:meth:`FoxgloveChannels.position`); the messages after it are held
@@ -186,13 +191,23 @@ class McapSink(Sink):
             return
         assert self._fox is not None
         fox = iter([m for position in self._fox.take() for m in position])
-        for item in held:
-            if item is None:
-                self._add(*next(fox))
-            elif item is _FLUSH:
-                self._flush_writer()
-            else:
-                self._add(*item)
+        add, channels, seq = self._w.add_message, self._channels, self._seq
+        try:
+            for item in held:
+                if item is None:
+                    topic, log_time_ns, data = next(fox)
+                elif item is _FLUSH:
+                    self._seq = seq
+                    self._flush_writer()
+                    continue
+                else:
+                    topic, log_time_ns, data = item
+                seq += 1
+                add(channels[topic], log_time_ns, data, log_time_ns, seq)
+        except OSError as exc:
+            raise TransportError(f"MCAP write to {self.path} failed: {exc}") from None
+        finally:
+            self._seq = seq
 
     def _flush_writer(self) -> None:
         try:

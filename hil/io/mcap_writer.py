@@ -46,6 +46,7 @@ __all__ = ["ChunkedMcapWriter"]
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")
 _MESSAGE_HEAD_BYTES = _MESSAGE_HEAD.size  # 31 = 9 (opcode, length) + 22
 _pack_message_head = _MESSAGE_HEAD.pack
+_OP_MESSAGE = int(Opcode.MESSAGE)
 #: Chunks closed but not yet written that the worker may hold (bounds the memory ahead of the file).
 _MAX_PENDING = 2
 
@@ -154,7 +155,7 @@ class ChunkedMcapWriter:
             c.index[channel_id] = [log_time, c.count]
         else:
             idx += (log_time, c.count)
-        c.parts += (_pack_message_head(Opcode.MESSAGE, n + 22, channel_id, sequence, log_time, publish_time),
+        c.parts += (_pack_message_head(_OP_MESSAGE, n + 22, channel_id, sequence, log_time, publish_time),
                     data)
         c.count += _MESSAGE_HEAD_BYTES + n
         if c.count > self._chunk_size:

@@ -168,16 +168,30 @@ TOPICS: tuple[str, ...] = tuple(SCHEMAS)
 
 
 # ------------------------------------------------------------------------------ helpers
+#: The last time :func:`time_ns` converted: its ns and their (sec, nsec) (one tuple, replaced whole);
+#: the records of one sample share their time tag, and each message asks for both forms.
+_NS_LAST: tuple[float, int, int, int] = (math.nan, 0, 0, 0)
+
+
+def _ns_entry(t_unix_s: float) -> tuple[float, int, int, int]:
+    global _NS_LAST
+    last = _NS_LAST
+    if t_unix_s == last[0]:
+        return last
+    ns = max(0, round(t_unix_s * 1e6) * 1000) if math.isfinite(t_unix_s) else 0
+    sec, nsec = divmod(ns, 1_000_000_000)
+    _NS_LAST = last = (t_unix_s, ns, sec, nsec)
+    return last
+
+
 def time_ns(t_unix_s: float) -> int:
     """POSIX seconds → integer ns at 1 µs resolution (float64 at ~1e9 s holds 0.1 µs); ≥ 0."""
-    if not math.isfinite(t_unix_s):
-        return 0
-    return max(0, round(t_unix_s * 1e6) * 1000)
+    return _ns_entry(t_unix_s)[1]
 
 
 def timestamp(t_unix_s: float) -> dict[str, int]:
     """Foxglove time ``{sec, nsec}`` of a POSIX time (a new dict each call)."""
-    sec, nsec = divmod(time_ns(t_unix_s), 1_000_000_000)
+    _, _, sec, nsec = _ns_entry(t_unix_s)
     return {"sec": sec, "nsec": nsec}
 
 
