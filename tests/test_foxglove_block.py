@@ -139,10 +139,14 @@ def test_enu_matrices_are_rotations() -> None:
 
 
 def _run(d: Path, name: str, **kw: Any) -> Path:
+    """A run into ``name``, then one more JSON topic and a message on it (as the smoother adds)."""
     mcap = McapSink(d / name, flush_interval_s=math.inf, **kw)
     truth = TruthSink(TruthTable.from_csv(d / "truth.csv"), [mcap])
-    Pipeline(fake_bundle(), parse_scenario(scenario_text()), [mcap, truth],
-             rx_is_mission_time=True).run(iter_frames(d / "frames.log"))
+    pipe = Pipeline(fake_bundle(), parse_scenario(scenario_text()), [mcap, truth], rx_is_mission_time=True)
+    pipe.run(iter_frames(d / "frames.log"), close=False)
+    mcap.add_json_topic("/extra", "magnav_hil.Extra", {"type": "object"})
+    mcap.write("/extra", 1, {"k": 1})
+    pipe.close()
     return d / name
 
 
