@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import asyncio
 import itertools
+import math
 import threading
 import time
 import uuid
@@ -149,6 +150,8 @@ class _StallingService(_OpenedService):
     the sample's last frame (:data:`STALL_AT`), with the housekeeping pass queued behind it.
     """
 
+    feed_batch_min = math.inf  # every frame through _feed, where the stall is arranged
+
     def __init__(self, opts: ServeOptions) -> None:
         super().__init__(opts)
         self.go = threading.Event()
@@ -267,6 +270,8 @@ class _StopWithBacklog(_OpenedService):
     """A service stopped (as ``--idle-exit`` or a signal stops it) while frames wait in its queue:
     the consumer blocks on its first sample until the whole burst is at the receive thread, then
     :meth:`stop` runs on the loop after the thread's hand-overs."""
+
+    feed_batch_min = math.inf  # every frame through _feed, where the stop is arranged
 
     def __init__(self, opts: ServeOptions, sent: threading.Event) -> None:
         super().__init__(opts)

@@ -22,11 +22,13 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any, TextIO
 
-from hil.can.codec import TimedFrame
+import numpy as np
+
+from hil.can.codec import FrameBatch, TimedFrame
 from hil.errors import DataError
 
-__all__ = ["DEFAULT_CHANNEL", "format_line", "parse_line", "write_log", "read_log", "to_message",
-           "read_messages", "log_times", "truncate_log"]
+__all__ = ["DEFAULT_CHANNEL", "format_line", "parse_line", "write_log", "read_log", "read_log_batch",
+           "to_message", "read_messages", "log_times", "truncate_log"]
 
 DEFAULT_CHANNEL = "vcan0"
 
@@ -88,6 +90,66 @@ def read_log(path: str | Path) -> Iterator[TimedFrame]:
                 raise DataError(f"{path}:{lineno}: {exc}") from None
             if fr is not None:
                 yield fr
+
+
+#: ASCII byte → hex digit value, 255 for a byte that is not a hex digit.
+_HEX = np.full(256, 255, dtype=np.uint8)
+for _i, _c in enumerate(b"0123456789ABCDEF"):
+    _HEX[_c] = _i
+for _i, _c in enumerate(b"abcdef"):
+    _HEX[_c] = 10 + _i
+
+
+def read_log_batch(path: str | Path) -> FrameBatch | None:
+    """All frames of a ``candump -L`` file at once, as a :class:`~hil.can.codec.FrameBatch`, when
+    every line has the layout :func:`format_line` writes for a standard 8-byte frame with one
+    interface name and one width of the seconds field (what ``firmware-sim generate`` writes);
+    None for any other file (blank lines, other IDs or lengths, a malformed line...): then
+    :func:`read_log` reads it line by line, with its errors.
+
+    The values are those of :func:`parse_line` bit for bit: the time is ``float(sec) +
+    float(usec) * 1e-6`` as there, the ID and the data are the same hex digits.
+    """
+    raw = Path(path).read_bytes()
+    if not raw.endswith(b"\n"):
+        return None
+    width = raw.find(b"\n") + 1
+    if width < 40 or len(raw) % width:
+        return None
+    n = len(raw) // width
+    a = np.frombuffer(raw, dtype=np.uint8).reshape(n, width)
+    if not raw.isascii():  # read_log reads ASCII text only
+        return None
+    dot = raw.find(b".")
+    close = dot + 7
+    if dot < 2 or raw[close:close + 2] != b") " or raw[0:1] != b"(":
+        return None
+    sp = raw.find(b" ", close + 2)
+    head = a[0, :sp + 1]
+    # the fixed columns: "(" digits "." 6 digits ") IFACE " 3 hex "#" 16 hex "\n", one IFACE on all lines
+    if width != sp + 1 + 3 + 1 + 16 + 1 or not (a[:, :1] == ord("(")).all() \
+            or not (a[:, dot] == ord(".")).all() or not (a[:, close:sp + 1] == head[close:]).all() \
+            or not (a[:, sp + 4] == ord("#")).all() or not (a[:, -1] == ord("\n")).all():
+        return None
+    sec_d = a[:, 1:dot].astype(np.int64) - ord("0")
+    usec_d = a[:, dot + 1:close].astype(np.int64) - ord("0")
+    if ((sec_d < 0) | (sec_d > 9)).any() or ((usec_d < 0) | (usec_d > 9)).any():
+        return None
+    hexes = _HEX[a[:, sp + 1:sp + 4]], _HEX[a[:, sp + 5:sp + 21]]
+    if (hexes[0] == 255).any() or (hexes[1] == 255).any():
+        return None
+    sec = sec_d @ (10 ** np.arange(dot - 2, -1, -1, dtype=np.int64))
+    usec = usec_d @ (10 ** np.arange(5, -1, -1, dtype=np.int64))
+    t_s = sec.astype(np.float64) + usec.astype(np.float64) * 1e-6
+    ident = hexes[0].astype(np.int64) @ np.array([256, 16, 1], dtype=np.int64)
+    if (ident > 0x7FF).any():
+        return None
+    nib = hexes[1].reshape(n, 8, 2)
+    payload = np.ascontiguousarray((nib[:, :, 0] << 4) | nib[:, :, 1])
+    blob = payload.tobytes()
+    data = [blob[k:k + 8] for k in range(0, 8 * n, 8)]
+    eight = np.full(n, 8, dtype=np.int64)
+    return FrameBatch(t_s, ident, eight, data, payload, eight.copy())
 
 
 def to_message(frame: TimedFrame | tuple[float, int, bytes], channel: str | None = None) -> Any:

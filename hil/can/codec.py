@@ -57,7 +57,8 @@ __all__ = [
     "DBC_PATH", "FRAMES", "FRAME_IDS", "FRAMES_PER_SAMPLE", "FRAME_SPACING_S", "FIELD_LSB_NT",
     "QUAT_LSB", "TIME_LSB_S", "FIELD_MAX_NT", "MagSample", "Status", "RejectReason", "Reject",
     "Event", "TimedFrame", "SampleAssembler", "crc8", "frame_crc", "load_dbc", "verify_dbc_layout",
-    "encode_sample", "encode_stream", "decode_frames", "is_sample_start",
+    "encode_sample", "encode_stream", "decode_frames", "is_sample_start", "FrameBatch", "GroupDecode",
+    "decode_groups",
     "CRC8_INIT", "CRC8_POLY", "CRC8_XOROUT", "FrameDef", "SignalDef",
 ]
 
@@ -82,6 +83,8 @@ _M24 = 0xFFFFFF
 _M48 = _U48_MAX
 
 _SLOT_OF_ID: dict[int, int] = {fid: i for i, fid in enumerate(FRAME_IDS)}
+#: STATUS words seen so far as :class:`Status` values (an IntFlag costs about a microsecond to make).
+_STATUS_OF: dict[int, Status] = {}
 
 
 # --------------------------------------------------------------------------------------------
@@ -133,6 +136,22 @@ class MagSample:
         object.__setattr__(self, "b_body_nT", b)
         object.__setattr__(self, "q_body_from_j2000", q)
         object.__setattr__(self, "status", Status(int(status)))
+
+    @classmethod
+    def _of_decoded(cls, counter: int, t_unix_utc_s: float, b_body_nT: NDArray[np.float64],
+                    q_body_from_j2000: NDArray[np.float64], status: int) -> MagSample:
+        """A sample from values already decoded into read-only float64 arrays (3,) and (4,), kept as
+        they are (:func:`decode_groups` hands out rows of its read-only blocks)."""
+        s = object.__new__(cls)
+        object.__setattr__(s, "counter", counter)
+        object.__setattr__(s, "t_unix_utc_s", t_unix_utc_s)
+        object.__setattr__(s, "b_body_nT", b_body_nT)
+        object.__setattr__(s, "q_body_from_j2000", q_body_from_j2000)
+        st = _STATUS_OF.get(status)
+        if st is None:
+            st = _STATUS_OF.setdefault(status, Status(status))
+        object.__setattr__(s, "status", st)
+        return s
 
     def replace(self, **changes: Any) -> MagSample:
         """A copy with some fields changed (``dataclasses.replace``)."""
@@ -274,6 +293,142 @@ def decode_frames(frames: Sequence[bytes]) -> MagSample:
     :class:`SampleAssembler`.
     """
     return _sample_from_raw(_raw_from_frames(frames))
+
+
+# --------------------------------------------------------------------------------------------
+# Batch decoding: many frames at once, for the assembler's fast path
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class FrameBatch:
+    """Frames as arrays, in arrival order: ``t_s`` (N,) receive (or mission) time [s],
+    ``arbitration_id`` (N,) int64, ``dlc`` (N,) int64, ``data`` the N payloads as ``bytes``, and
+    ``payload`` (N, 8) uint8 (a payload's first 8 bytes, zero-padded; meaningful where
+    ``len(data[k]) == 8``).  :meth:`SampleAssembler.push_batch` and
+    :meth:`hil.pipeline.Pipeline.run` take it."""
+
+    t_s: NDArray[np.float64]
+    arbitration_id: NDArray[np.int64]
+    dlc: NDArray[np.int64]
+    data: Sequence[bytes]
+    payload: NDArray[np.uint8]
+    data_len: NDArray[np.int64]
+
+    @classmethod
+    def from_frames(cls, t_s: Sequence[float], arbitration_id: Sequence[int], data: Sequence[bytes],
+                    dlc: Sequence[int] | None = None) -> FrameBatch:
+        """A batch from per-frame sequences (``dlc`` defaults to each payload's length)."""
+        blobs = [bytes(d) for d in data]
+        n = len(blobs)
+        lens = np.fromiter((len(d) for d in blobs), dtype=np.int64, count=n)
+        payload = np.zeros((n, 8), dtype=np.uint8)
+        if n and bool((lens == 8).all()):
+            payload[:] = np.frombuffer(b"".join(blobs), dtype=np.uint8).reshape(n, 8)
+        else:
+            for k, d in enumerate(blobs):
+                payload[k, :min(len(d), 8)] = np.frombuffer(d[:8], dtype=np.uint8)
+        dl = lens.copy() if dlc is None else np.asarray(dlc, dtype=np.int64).reshape(n)
+        return cls(np.asarray(t_s, dtype=np.float64).reshape(n),
+                   np.asarray(arbitration_id, dtype=np.int64).reshape(n), dl, blobs, payload, lens)
+
+    def __len__(self) -> int:
+        return len(self.data)
+
+
+_CRC8_NP = np.array([crc8(bytes((b,)), init=0, xorout=0) for b in range(256)], dtype=np.uint8)
+
+
+class GroupDecode(NamedTuple):
+    """The well-formed sample groups of a :class:`FrameBatch` (:func:`decode_groups`), one entry per
+    group, in frame order: ``start`` index of its MAG_TIME frame, its ``counter``, raw time tag
+    ``t_ms``, the decoded values (``t_unix_utc_s``, ``b_body_nT`` (G, 3), ``q_body_from_j2000``
+    (G, 4), ``status``), and ``valid``: the sample passes every check of
+    :meth:`SampleAssembler._complete` but the time order (which depends on the samples accepted
+    before it)."""
+
+    start: NDArray[np.int64]
+    counter: NDArray[np.int64]
+    t_ms: NDArray[np.int64]
+    t_unix_utc_s: NDArray[np.float64]
+    b_body_nT: NDArray[np.float64]
+    q_body_from_j2000: NDArray[np.float64]
+    status: NDArray[np.int64]
+    valid: NDArray[np.bool_]
+
+
+def _frame_crcs(ids: NDArray[np.int64], payload: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    """:func:`frame_crc` of every frame (the same table walk, over all frames at once)."""
+    table = _CRC8_NP
+    crc = table[(CRC8_INIT ^ ((ids >> 8) & 0xFF)).astype(np.intp)]
+    crc = table[crc ^ (ids & 0xFF).astype(np.uint8)]
+    for i in range(7):
+        crc = table[crc ^ payload[:, i]]
+    return crc ^ np.uint8(CRC8_XOROUT)
+
+
+def _s24_np(u: NDArray[np.int64]) -> NDArray[np.int64]:
+    return u - ((u & 0x800000) << 1)
+
+
+def decode_groups(batch: FrameBatch, timeout_s: float | None) -> GroupDecode:
+    """Find the well-formed groups of a batch and decode them at once.
+
+    A well-formed group is five consecutive frames with the IDs 0x101..0x105 in sending order, DLC 8
+    and 8 data bytes each, a good CRC each, one counter, and each frame's time no more than
+    ``timeout_s`` [s] after the first's (None: no limit), i.e. frames that
+    :meth:`SampleAssembler.push`, given them one by one after a closed sample of the previous
+    counter, takes into one sample without a reject.  Values are decoded by the rules of
+    :func:`decode_frames` with the same float64 operations, so they are bit for bit the per-frame
+    path's.
+    """
+    ids, pl = batch.arbitration_id, batch.payload
+    n = len(batch)
+    empty_i = np.zeros(0, dtype=np.int64)
+    if n < FRAMES_PER_SAMPLE:
+        z = np.zeros((0,), dtype=np.float64)
+        return GroupDecode(empty_i, empty_i, empty_i, z, np.zeros((0, 3)), np.zeros((0, 4)), empty_i,
+                           np.zeros(0, dtype=bool))
+    ok = (batch.dlc == 8) & (batch.data_len == 8) & (_frame_crcs(ids, pl) == pl[:, 7])
+    m = n - FRAMES_PER_SAMPLE + 1
+    cand = np.ones(m, dtype=bool)
+    c0 = pl[:m, 0]
+    t0 = batch.t_s[:m]
+    for k, fid in enumerate(FRAME_IDS):
+        sl = slice(k, k + m)
+        cand &= (ids[sl] == fid) & ok[sl] & (pl[sl, 0] == c0)
+        if k and timeout_s is not None:
+            cand &= ~(batch.t_s[sl] - t0 > timeout_s)
+    start = np.flatnonzero(cand).astype(np.int64)
+    w = [pl[start + k].astype(np.int64) for k in range(FRAMES_PER_SAMPLE)]
+
+    def field(k: int, byte0: int, nbytes: int) -> NDArray[np.int64]:
+        v = np.zeros(start.size, dtype=np.int64)
+        for j in range(nbytes):
+            v |= w[k][:, byte0 + j] << (8 * j)
+        return v
+
+    t_ms = field(0, 1, 6)
+    b = np.stack([_s24_np(field(1, 1, 3)), _s24_np(field(1, 4, 3)), _s24_np(field(2, 1, 3))], axis=1)
+    status = field(2, 4, 2)
+    q = np.stack([_s24_np(field(3, 1, 3)), _s24_np(field(3, 4, 3)), _s24_np(field(4, 1, 3)),
+                  _s24_np(field(4, 4, 3))], axis=1)
+    att_invalid = (status & int(Status.ATTITUDE_INVALID)) != 0
+    q_none = q == I24_NO_VALUE
+    valid = (t_ms != TIME_NO_VALUE) & ~(b == I24_NO_VALUE).any(axis=1) & (att_invalid | ~q_none.any(axis=1))
+    valid &= ~(np.abs(b) == _I24_MAX).any(axis=1) & ~(np.abs(q) == _I24_MAX).any(axis=1)
+    valid &= (status & int(Status.SENSOR_SATURATED)) == 0
+    bf = b.astype(np.float64) * FIELD_LSB_NT
+    qf = np.where(q_none, np.nan, q.astype(np.float64) * QUAT_LSB)
+    # |q| as _complete sums it: ((q0² + q1²) + q2²) + q3²
+    qn = np.sqrt(((qf[:, 0] * qf[:, 0] + qf[:, 1] * qf[:, 1]) + qf[:, 2] * qf[:, 2]) + qf[:, 3] * qf[:, 3])
+    with np.errstate(invalid="ignore"):
+        q_ok = np.isfinite(qn) & ~(np.abs(qn - 1.0) > QUAT_NORM_TOL)
+    valid &= att_invalid | q_ok
+    t = t_ms.astype(np.float64) / _TIME_TICKS_PER_S
+    bf.setflags(write=False)
+    qf.setflags(write=False)
+    return GroupDecode(start, w[0][:, 0].copy(), t_ms, t, bf, qf, status, valid)
 
 
 class RejectReason(enum.StrEnum):
@@ -500,6 +655,35 @@ class SampleAssembler:
         if self._n_filled == FRAMES_PER_SAMPLE:
             events.append(self._complete(timestamp))
         return events
+
+    def take_group(self, groups: GroupDecode, j: int, batch: FrameBatch) -> MagSample | None:
+        """Take the well-formed group ``j`` of :func:`decode_groups` (frames ``groups.start[j]`` ..
+        ``+4`` of ``batch``) whole, as five :meth:`push` calls would: the sample, with the
+        assembler's state and counts exactly as after those pushes.  None, with nothing changed,
+        when the pushes would give any reject (a sample still open, a counter that is not the next,
+        a check of the sample, its time tag not after the last accepted one's): then push the five
+        frames one by one."""
+        c = int(groups.counter[j])
+        cur = self._cur
+        if self._open or (cur is not None and ((c - cur) & _M8) != 1) or not groups.valid[j]:
+            return None
+        t_ms = int(groups.t_ms[j])
+        last = self._last_t_ms
+        if last is not None and t_ms <= last:
+            return None
+        i = int(groups.start[j])
+        self.n_frames += FRAMES_PER_SAMPLE
+        self._cur = c
+        self._slots = list(batch.data[i:i + FRAMES_PER_SAMPLE])
+        self._n_filled = FRAMES_PER_SAMPLE
+        self._hi = FRAMES_PER_SAMPLE - 1
+        self._open = False
+        self._repeat = False
+        self._open_ts = float(batch.t_s[i])
+        self._last_t_ms = t_ms
+        self.n_samples += 1
+        return MagSample._of_decoded(c, float(groups.t_unix_utc_s[j]), groups.b_body_nT[j],
+                                     groups.q_body_from_j2000[j], int(groups.status[j]))
 
     def push_message(self, msg: Any) -> list[Event]:
         """Take a ``can.Message``: error/remote frames → ``error_frame``, extended IDs → ``unknown_id``."""

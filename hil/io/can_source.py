@@ -482,6 +482,7 @@ class CanSource:
         self.n_remote_frames = 0
         self.backlog_max = 0
         self.wait_max_s = 0.0
+        self._pending_error: Exception | None = None
 
     @property
     def channel_info(self) -> str:
@@ -546,18 +547,15 @@ class CanSource:
         so there it moves on as soon as the loop next comes round)."""
         return None if self._reader is None else self._reader.t_last_rx
 
-    async def recv(self, timeout_s: float | None = None) -> RxFrame | None:
-        """The next frame, or None after ``timeout_s`` without one; raises StopAsyncIteration once closed."""
+    def _check_open(self) -> None:
         if self._ended:
             raise StopAsyncIteration
-        self.start()
-        assert self._reader is not None
-        q = self._reader.buffer
-        self.backlog_max = max(self.backlog_max, q.qsize())
-        try:
-            item: Any = await (q.get() if timeout_s is None else asyncio.wait_for(q.get(), timeout_s))
-        except TimeoutError:
-            return None
+        err, self._pending_error = self._pending_error, None
+        if err is not None:
+            raise TransportError(f"CAN bus {self.channel_info} failed: {err}") from err
+
+    def _frame_of(self, item: Any) -> RxFrame:
+        """The frame of a queue item (the end marker: StopAsyncIteration; a bus error: TransportError)."""
         if item is _END:
             self._ended = True
             raise StopAsyncIteration
@@ -568,14 +566,52 @@ class CanSource:
         self.wait_max_s = max(self.wait_max_s, (t_mono_ns - t_arrival_ns) * 1e-9)
         frame = RxFrame.from_message(msg, t_mono_ns)
         self.n_frames += 1
-        if self.n_frames % _YIELD_EVERY == 0:
-            # get() on a non-empty queue never suspends: while a backlog is worked off, let the loop run
-            # its other tasks (housekeeping, the thread's batches) now and then
-            await asyncio.sleep(0)
         if frame.is_error_frame:
             self.n_error_frames += 1
         elif frame.is_remote_frame:
             self.n_remote_frames += 1
+        return frame
+
+    async def recv_batch(self, max_frames: int = _RX_BATCH) -> list[RxFrame]:
+        """The next frame and those queued behind it, at most ``max_frames`` (waits for the first);
+        raises StopAsyncIteration once closed and everything queued was taken, TransportError for a
+        bus error (after the frames queued before it).  Lets the loop run its other tasks after a
+        batch of more than one frame, as :meth:`recv` does every :data:`_YIELD_EVERY` frames."""
+        self._check_open()
+        self.start()
+        assert self._reader is not None
+        q = self._reader.buffer
+        self.backlog_max = max(self.backlog_max, q.qsize())
+        frames = [self._frame_of(await q.get())]
+        while len(frames) < max_frames and not q.empty():
+            item = q.get_nowait()
+            if item is _END:
+                self._ended = True
+                break
+            if isinstance(item, Exception):
+                self._pending_error = item
+                break
+            frames.append(self._frame_of(item))
+        if len(frames) > 1:
+            await asyncio.sleep(0)
+        return frames
+
+    async def recv(self, timeout_s: float | None = None) -> RxFrame | None:
+        """The next frame, or None after ``timeout_s`` without one; raises StopAsyncIteration once closed."""
+        self._check_open()
+        self.start()
+        assert self._reader is not None
+        q = self._reader.buffer
+        self.backlog_max = max(self.backlog_max, q.qsize())
+        try:
+            item: Any = await (q.get() if timeout_s is None else asyncio.wait_for(q.get(), timeout_s))
+        except TimeoutError:
+            return None
+        frame = self._frame_of(item)
+        if self.n_frames % _YIELD_EVERY == 0:
+            # get() on a non-empty queue never suspends: while a backlog is worked off, let the loop run
+            # its other tasks (housekeeping, the thread's batches) now and then
+            await asyncio.sleep(0)
         return frame
 
     def __aiter__(self) -> AsyncIterator[RxFrame]:

@@ -15,23 +15,47 @@ from __future__ import annotations
 from collections.abc import Iterator
 from pathlib import Path
 
-from hil.can.candump import read_log
+from hil.can.candump import read_log, read_log_batch
+from hil.can.codec import FrameBatch
 from hil.errors import DataError
 
-__all__ = ["FrameEvent", "iter_frames", "count_frames"]
+__all__ = ["FrameEvent", "FrameLog", "iter_frames", "count_frames"]
 
 #: ``(t_rx [s], arbitration_id, data)``.
 FrameEvent = tuple[float, int, bytes]
 
 
-def iter_frames(path: str | Path) -> Iterator[FrameEvent]:
-    """Frames of a ``candump -L`` log in file order; a malformed line is a
+class FrameLog:
+    """The frames of a ``candump -L`` log: iterating gives :data:`FrameEvent` tuples in file order
+    (read line by line; a malformed line is a :class:`~hil.errors.DataError` naming the file and
+    line, raised when the iteration reaches it); :meth:`frame_batch` gives them all at once as
+    arrays when the whole file has the generator's regular layout
+    (:func:`~hil.can.candump.read_log_batch`), which :meth:`hil.pipeline.Pipeline.run` uses.
+    Nothing is read before either is called; a missing file is a DataError then."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+
+    def _check(self) -> None:
+        if not self.path.is_file():
+            raise DataError(f"frames log {self.path} does not exist")
+
+    def __iter__(self) -> Iterator[FrameEvent]:
+        self._check()
+        for fr in read_log(self.path):
+            yield fr.t_s, fr.arbitration_id, fr.data
+
+    def frame_batch(self) -> FrameBatch | None:
+        """All frames as one :class:`~hil.can.codec.FrameBatch`, or None when the file is not of the
+        regular layout (then iterate)."""
+        self._check()
+        return read_log_batch(self.path)
+
+
+def iter_frames(path: str | Path) -> FrameLog:
+    """Frames of a ``candump -L`` log in file order (a :class:`FrameLog`); a malformed line is a
     :class:`~hil.errors.DataError` naming the file and line."""
-    p = Path(path)
-    if not p.is_file():
-        raise DataError(f"frames log {p} does not exist")
-    for fr in read_log(p):
-        yield fr.t_s, fr.arbitration_id, fr.data
+    return FrameLog(path)
 
 
 def count_frames(path: str | Path) -> int:

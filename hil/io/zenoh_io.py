@@ -49,6 +49,7 @@ import argparse
 import json
 import logging
 import math
+import queue
 import re
 import threading
 import time
@@ -262,6 +263,12 @@ def config_from_args(args: argparse.Namespace, *, role: str = "serve") -> zenoh.
 
 # ------------------------------------------------------------------ publisher side
 
+#: Records waiting for a background publisher at most (:class:`ZenohSink`, ``background``) [records]:
+#: 2.5 s of states and residuals at 1,600 samples/s (a saturated 1 Mbit/s bus), ≤ about 80 MB.
+BACKGROUND_MAX = 8192
+#: How long :meth:`ZenohSink.close` waits for a background publisher to put what waits [s].
+BACKGROUND_CLOSE_S = 30.0
+
 
 class ZenohSink(Sink):
     """A pipeline sink publishing state, residual and health records over zenoh.
@@ -276,6 +283,18 @@ class ZenohSink(Sink):
         Close the session in :meth:`close` (default True, also for a session passed in).
     express : bool
         zenoh ``express`` (no batching) for the publishers; off by default (module docstring).
+    background : bool
+        Encode and put on a publisher thread of the sink's own (``hil serve``), not on the caller's:
+        a put of a state (about 26 kB) waits a few hundred µs for zenoh's transmit task, which then
+        no longer holds up the event loop that reads the bus and steps the filter (zenoh releases
+        the GIL while it waits).  The records go out in the order they came, one FIFO for every
+        kind; ``seq`` is counted when a record comes, so a record dropped because
+        ``background_max`` records already wait (:attr:`n_dropped`, as zenoh's own DROP would) is a
+        ``seq`` gap at the subscribers.  :meth:`close` publishes what waits first.  Off by default:
+        then each put is done when the hook returns.
+    background_max : int
+        Records waiting for the publisher thread at most [records] (default
+        :data:`BACKGROUND_MAX`).
 
     Notes
     -----
@@ -284,11 +303,13 @@ class ZenohSink(Sink):
     samples go to MCAP only; rejects reach zenoh through residual and health records; the truth and
     estimate − truth are never published, they stay in MCAP/Rerun).  None of them raises.  The
     queryable answers from zenoh's threads; it reads the latest payload bytes, replaced atomically
-    on each put.
+    on each put.  Records are immutable (frozen, read-only arrays), so the publisher thread reads
+    them as they are.
     """
 
     def __init__(self, session_or_config: zenoh.Session | zenoh.Config | None, spacecraft: str, *,
-                 close_session: bool = True, express: bool = False) -> None:
+                 close_session: bool = True, express: bool = False, background: bool = False,
+                 background_max: int = 0) -> None:
         self.spacecraft = check_spacecraft(spacecraft)
         if isinstance(session_or_config, zenoh.Session):
             self.session = session_or_config
@@ -303,6 +324,10 @@ class ZenohSink(Sink):
         self.n_queries = 0
         self.last_error: str | None = None
         self._seq: dict[str, int] = dict.fromkeys(KINDS, 0)
+        self.n_dropped: dict[str, int] = dict.fromkeys(KINDS, 0)
+        self._background_max = int(background_max) if background_max > 0 else BACKGROUND_MAX
+        self._queue: queue.SimpleQueue[tuple[str, Any, int] | None] | None = None
+        self._thread: threading.Thread | None = None
         self._latest: dict[str, bytes] = {}
         self._latest_keys = {k: zenoh.KeyExpr(latest_key(self.spacecraft, k)) for k in KINDS}
         try:
@@ -321,6 +346,11 @@ class ZenohSink(Sink):
                 self.session.close()
             raise TransportError(f"zenoh declarations for {self.spacecraft!r} failed: "
                                  f"{_zerror_text(exc)}") from exc
+        if background:
+            self._queue = queue.SimpleQueue()
+            self._thread = threading.Thread(target=self._publisher, name=f"zenoh publisher {self.spacecraft}",
+                                            daemon=True)
+            self._thread.start()
 
     # -- pipeline sink protocol ---------------------------------------------------------------
     def on_state(self, record: Any) -> None:
@@ -340,6 +370,22 @@ class ZenohSink(Sink):
             return
         seq = self._seq[kind]
         self._seq[kind] = seq + 1
+        q = self._queue
+        if q is None:
+            self._put(kind, record, seq)
+        elif q.qsize() >= self._background_max:
+            self.n_dropped[kind] += 1
+        else:
+            q.put((kind, record, seq))
+
+    def _publisher(self) -> None:
+        """The publisher thread (``background``): puts what comes, in order, until the end marker."""
+        q = self._queue
+        assert q is not None
+        while (item := q.get()) is not None:
+            self._put(*item)
+
+    def _put(self, kind: str, record: Any, seq: int) -> None:
         try:
             payload = encode_record(record, kind=kind, spacecraft=self.spacecraft, seq=seq)
             self._latest[kind] = payload
@@ -381,7 +427,7 @@ class ZenohSink(Sink):
     def stats(self) -> dict[str, Any]:
         """Counters for health records: puts and errors per kind, queries answered."""
         return {"n_published": dict(self.n_published), "n_errors": dict(self.n_errors),
-                "n_queries": self.n_queries, "last_error": self.last_error}
+                "n_dropped": dict(self.n_dropped), "n_queries": self.n_queries, "last_error": self.last_error}
 
     # -- shutdown -----------------------------------------------------------------------------
     def close(self) -> None:
@@ -390,6 +436,9 @@ class ZenohSink(Sink):
             if self._closed:
                 return
             self._closed = True
+        if self._queue is not None and self._thread is not None:  # what waits goes out first
+            self._queue.put(None)
+            self._thread.join(timeout=BACKGROUND_CLOSE_S)
         entities: list[Any] = [self._token, self._queryable, *self._pubs.values()]
         for entity in entities:
             try:

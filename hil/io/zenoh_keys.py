@@ -149,14 +149,26 @@ def payload_schema(kind: str) -> dict[str, Any]:
 def encode_record(record: Any, *, kind: str, spacecraft: str, seq: int,
                   t_pub_unix_s: float | None = None) -> bytes:
     """The JSON payload of one put: ``record`` (:func:`record_to_dict`) plus the reserved ``"pub"``
-    envelope, as compact UTF-8 JSON bytes."""
-    body = record_to_dict(kind, record)
+    envelope, as compact UTF-8 JSON bytes.
+
+    Encoded as MCAP encodes its messages (:func:`hil.io.schemas.encode_json`: orjson, floats in
+    their shortest round-trip form, NaN and ±inf as ``null``), a state's covariance straight from
+    its array (``state_message(..., arrays=True)``): the same JSON values as the standard library's
+    encoder of :func:`record_to_dict`'s object, in about a thirtieth of its time for a 33-state
+    covariance.  A value orjson does not take is cleaned (:func:`~hil.io.jsonable.to_jsonable`) and
+    encoded by the standard library."""
+    from hil.io import schemas
+
+    if kind == "state" and not isinstance(record, Mapping):
+        body = schemas.state_message(record, arrays=True)[1]
+    else:
+        body = record_to_dict(kind, record)
     body["pub"] = {"kind": kind, "spacecraft": spacecraft, "seq": seq,
                    "t_unix_s": time.time() if t_pub_unix_s is None else t_pub_unix_s,
                    "schema": PAYLOAD_SCHEMA}
     try:
-        return json.dumps(body, separators=(",", ":"), allow_nan=False).encode()
-    except (ValueError, TypeError):  # a NaN or a non-JSON type slipped through: clean and retry
+        return schemas.encode_json(body)
+    except TypeError:  # a type orjson does not take (e.g. an integer beyond 64 bits): clean and retry
         return json.dumps(to_jsonable(body), separators=(",", ":"), allow_nan=False).encode()
 
 

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from hil.can.codec import MagSample, Reject, SampleAssembler
+from hil.can.codec import FrameBatch, MagSample, Reject, SampleAssembler, decode_groups
 from hil.errors import DataError, EstimationError, TransportError
 from hil.estimation.acquisition import ModeController, ModeEvent
 from hil.estimation.tuning import orbit_period_s, resolve_filter_spec
@@ -431,13 +431,91 @@ class Pipeline:
         self._emit("on_health", rec)
 
     # ------------------------------------------------------------------- runs
-    def run(self, events: Iterable[tuple[float, int, bytes]], *, close: bool = True) -> RunSummary:
+    def _wants(self, hook: str) -> bool:
+        """Whether any sink does something with ``hook`` (not :class:`Sink`'s no-op)."""
+        base = getattr(Sink, hook)
+        return any(getattr(getattr(s, hook, None), "__func__", None) is not base for s in self.sinks)
+
+    def on_frame_batch(self, batch: FrameBatch, *, t_mono_ns: Any = None,
+                       after: Callable[[list[StateRecord | RejectRecord]], None] | None = None,
+                       ) -> list[StateRecord | RejectRecord]:
+        """Feed a :class:`~hil.can.codec.FrameBatch` (frames in arrival order): the same records,
+        counters and sink calls, in the same order, as :meth:`on_frame` frame by frame.
+
+        The well-formed sample groups are decoded at once (:func:`~hil.can.codec.decode_groups`);
+        a group the assembler takes whole (:meth:`~hil.can.codec.SampleAssembler.take_group`)
+        skips the per-frame path, every other frame goes through :meth:`on_frame`.
+        ``t_mono_ns``: a sequence of the frames' monotonic receipt times [ns] for the latency
+        (None: the clock when a frame is handled).  ``after``: called with the records of each frame
+        that completed samples, right after that frame (before the next one is taken), as a caller
+        feeding :meth:`on_frame` would act on its result.  Returns the records of the samples
+        completed.
+        """
+        asm = self.assembler
+        groups = decode_groups(batch, asm.timeout_s)
+        starts = groups.start.tolist()
+        t_list = batch.t_s.tolist()
+        ids = batch.arbitration_id.tolist()
+        dlcs = batch.dlc.tolist()
+        data = batch.data
+        frames_wanted = self._wants("on_frame")
+        counters = self.counters
+        out: list[StateRecord | RejectRecord] = []
+        n = len(t_list)
+        i = 0
+        j = 0
+        n_groups = len(starts)
+        while i < n:
+            while j < n_groups and starts[j] < i:
+                j += 1
+            sample = asm.take_group(groups, j, batch) if j < n_groups and starts[j] == i else None
+            if sample is None:
+                r = self.on_frame(t_list[i], ids[i], data[i], dlcs[i],
+                                  t_mono_ns=None if t_mono_ns is None else t_mono_ns[i])
+                if r:
+                    out.extend(r)
+                    if after is not None:
+                        after(r)
+                i += 1
+                continue
+            last = i + 4
+            if frames_wanted:
+                emit, mission = self._emit, self._mission_time
+                for k in range(i, last + 1):
+                    self._last_rx = t_k = t_list[k]
+                    idx = counters["frames"]
+                    counters["frames"] += 1
+                    emit("on_frame", records.FrameRecord(idx, t_k, mission(t_k), ids[k], data[k], dlcs[k]))
+            else:
+                self._last_rx = t_list[last]
+                counters["frames"] += 5
+            t0 = self._clock() if t_mono_ns is None else t_mono_ns[last]
+            rec = self._on_decoded(sample, t_list[last], t0)
+            out.append(rec)
+            if after is not None:
+                after([rec])
+            i = last + 1
+        return out
+
+    def run(self, events: Iterable[tuple[float, int, bytes]] | FrameBatch, *,
+            close: bool = True) -> RunSummary:
         """Feed ``(t_rx, arbitration_id, data)`` events (e.g. :func:`hil.io.frames_source.iter_frames`),
-        then :meth:`close` (unless ``close=False``); returns a :class:`RunSummary`."""
+        then :meth:`close` (unless ``close=False``); returns a :class:`RunSummary`.
+
+        A :class:`~hil.can.codec.FrameBatch`, or events that give one (``frame_batch()``, as
+        :class:`hil.io.frames_source.FrameLog` does for a regular log), go through
+        :meth:`on_frame_batch`: the same records and counters, with the complete samples decoded
+        together."""
         w0 = time.perf_counter()
-        on_frame = self.on_frame
-        for t_rx, fid, data in events:
-            on_frame(t_rx, fid, data)
+        batch = events if isinstance(events, FrameBatch) else None
+        if batch is None and callable(getattr(events, "frame_batch", None)):
+            batch = events.frame_batch()  # type: ignore[union-attr]
+        if batch is not None:
+            self.on_frame_batch(batch)
+        else:
+            on_frame = self.on_frame
+            for t_rx, fid, data in events:  # type: ignore[union-attr]
+                on_frame(t_rx, fid, data)
         if close:
             self.close()
         return RunSummary(dict(self.counters), dict(self.rejects), dict(self.gate_rejects),

@@ -40,6 +40,13 @@ HEALTH_INTERVAL_S = 5.0
 MCAP_CHUNK_BYTES = 32 << 20
 #: The codec assembler's incomplete-sample time-out on the receive clock [s] (the pipeline's default).
 ASSEMBLER_TIMEOUT_S = 1.0
+#: Frames taken from the receive queue at most at a time [frames]: the loop runs its other tasks
+#: (housekeeping, reading the socket) between two such batches.
+FEED_BATCH_MAX = 64
+#: A batch of at least this many frames [frames] goes through the pipeline's batch path
+#: (:meth:`hil.pipeline.Pipeline.on_frame_batch`); fewer (a bus not faster than the service) frame by
+#: frame, where the batch's fixed cost would be larger than what it saves.
+FEED_BATCH_MIN = 10
 #: Receive buffer asked for on the bus socket [bytes] (the kernel caps it at net.core.rmem_max and
 #: doubles it for bookkeeping).  The default (~208 KiB, ~200 small datagrams or ~400 CAN frames) is
 #: 0.1 s at 2,000 frames/s: a chunk compression, a Rerun batch or a busy machine can stall longer.
@@ -213,6 +220,10 @@ class Service:
     failing) and finishes every output.
     """
 
+    #: Batches of at least this many frames go through the pipeline's batch path
+    #: (:meth:`_feed_many`); a subclass that acts on single frames in :meth:`_feed` raises it.
+    feed_batch_min: float = FEED_BATCH_MIN
+
     def __init__(self, opts: ServeOptions, *, stderr: TextIO | None = None) -> None:
         self.opts = opts
         self.err = stderr if stderr is not None else sys.stderr
@@ -333,7 +344,8 @@ class Service:
         if self.opts.zenoh is not None:
             from hil.io.zenoh_io import ZenohSink
 
-            self.zenoh_sink = ZenohSink(self.opts.zenoh, self.spacecraft)
+            # puts on the sink's own thread: zenoh's waits do not hold up the loop (ZenohSink)
+            self.zenoh_sink = ZenohSink(self.opts.zenoh, self.spacecraft, background=True)
             self.pipe.add_sink(self.zenoh_sink)
 
     def _describe(self) -> str:
@@ -365,41 +377,66 @@ class Service:
             out = pipe.on_can_message(fr.message, t_mono_ns=fr.t_mono_ns)
         else:
             out = pipe.on_frame(fr.t_rx, fr.arbitration_id, fr.data, fr.dlc, t_mono_ns=fr.t_mono_ns)
-        if out and self.recorder is not None and self._since_checkpoint > 0:
-            if not self._first_state_checkpointed or self._since_checkpoint >= self.opts.snapshot_every or \
-                    time.monotonic() - self.recorder.t_last >= FLUSH_INTERVAL_S:
-                self._first_state_checkpointed = True
-                self._checkpoint("samples")
+        self._after_records(out)
 
     def _checkpoint(self, reason: str) -> None:
         if self.recorder is not None:
             self.recorder.checkpoint(self.pipe, reason)
         self._since_checkpoint = 0
 
+    def _after_records(self, out: list[Any]) -> None:
+        """After a frame that completed samples (``out``: their records): a checkpoint when due."""
+        if out and self.recorder is not None and self._since_checkpoint > 0:
+            if not self._first_state_checkpointed or self._since_checkpoint >= self.opts.snapshot_every or \
+                    time.monotonic() - self.recorder.t_last >= FLUSH_INTERVAL_S:
+                self._first_state_checkpointed = True
+                self._checkpoint("samples")
+
+    def _feed_many(self, frames: list[Any]) -> None:
+        """Frames taken from the receive queue together: as :meth:`_feed` one by one, or (at least
+        :data:`FEED_BATCH_MIN` frames, none of them special) through
+        :meth:`~hil.pipeline.Pipeline.on_frame_batch`, which gives the same records and checkpoints at
+        the same frames, with the complete samples decoded together (:attr:`feed_batch_min`)."""
+        if len(frames) < self.feed_batch_min or any(fr.is_special for fr in frames):
+            for fr in frames:
+                self._feed(fr)
+            return
+        from hil.can.codec import FrameBatch
+
+        batch = FrameBatch.from_frames([fr.t_rx for fr in frames], [fr.arbitration_id for fr in frames],
+                                       [fr.data for fr in frames], [fr.dlc for fr in frames])
+        self.pipe.on_frame_batch(batch, after=self._after_records)
+
     async def _receive(self) -> None:
         assert self.source is not None
         gate = self.gate
         src, c = self.source, self.pipe.counters
-        async for fr in src:
-            self.n_rx += 1
+        while True:
+            try:
+                frames = await src.recv_batch(FEED_BATCH_MAX)
+            except StopAsyncIteration:
+                break
+            self.n_rx += len(frames)
             self._t_last_frame = time.monotonic()
             # the receive queue in /health (and so over zenoh): what waits for the filter right now
             c["rx_backlog"] = src.backlog
             c["rx_backlog_max"] = src.backlog_max
             c["rx_dropped"] = src.n_dropped
-            if gate is None:
-                self._feed(fr)
-                continue
-            for f in gate.push(fr):
-                self._feed(f)
-            c["resumed_skip"] = gate.n_skipped_samples
-            c["resumed_skip_frames"] = gate.n_skipped_frames
-            c["resumed_skip_total"] = self._skip_base[0] + gate.n_skipped_samples
-            c["resumed_skip_frames_total"] = self._skip_base[1] + gate.n_skipped_frames
-            if gate.open:
-                self.say(f"resume gate open: {gate.n_skipped_samples} samples already processed were "
-                         "skipped")
-                gate = None
+            k = 0
+            while gate is not None and k < len(frames):
+                for f in gate.push(frames[k]):
+                    self._feed(f)
+                k += 1
+                c["resumed_skip"] = gate.n_skipped_samples
+                c["resumed_skip_frames"] = gate.n_skipped_frames
+                c["resumed_skip_total"] = self._skip_base[0] + gate.n_skipped_samples
+                c["resumed_skip_frames_total"] = self._skip_base[1] + gate.n_skipped_frames
+                if gate.open:
+                    self.say(f"resume gate open: {gate.n_skipped_samples} samples already processed were "
+                             "skipped")
+                    gate = None
+            if k < len(frames):
+                self._feed_many(frames[k:] if k else frames)
 
     def _idle_due(self, now: float) -> bool:
         """:func:`idle_exit_due` for the service's receive queue (idle counting starts with the first
