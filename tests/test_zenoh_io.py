@@ -6,6 +6,7 @@ Every session, subprocess and thread is started by the test and closed after; lo
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -180,6 +181,54 @@ def test_every_state_reaches_a_watcher_in_another_process_in_order(sink: ZenohSi
           f"{len(encode_record(states[0], kind='state', spacecraft=SC, seq=0))} B: "
           f"median {np.median(lat_ms):.3f} ms, p99 {np.percentile(lat_ms, 99):.3f} ms, "
           f"max {lat_ms.max():.3f} ms")  # a figure: it depends on the load of the machine
+
+
+def test_a_background_sink_publishes_every_record_in_order(endpoint: str) -> None:
+    """``background=True`` (the service's sink): states and health from the publisher thread, in the
+    order they came, none lost; close() puts what still waits first."""
+    n = 150
+    bg = ZenohSink(zenoh_config(listen=[endpoint]), SC, background=True)
+    proc = _spawn(WATCHER, endpoint, SC, str(n), "20")
+    try:
+        assert _readline(proc, 15) == "READY"
+        assert _wait(lambda: bg.has_subscribers("state"), 10), "subscriber never matched"
+        for i in range(n):
+            bg.on_state(make_state(i))
+            if i % 50 == 0:
+                bg.on_health({"i": i})
+        bg.close()  # at once: what waits goes out before the session closes
+        out, err = proc.communicate(timeout=30)
+    finally:
+        bg.close()
+        _finish(proc)
+    assert proc.returncode == 0, err
+    recs = [json.loads(line) for line in out.strip().splitlines() if line.startswith("{")]
+    assert [r["seq"] for r in recs] == list(range(n)), "lost, duplicated or reordered states"
+    assert bg.n_published["state"] == n and bg.n_published["health"] == 3
+    assert bg.stats()["n_dropped"] == {"state": 0, "residual": 0, "health": 0}
+    bg.on_state(make_state(0))  # after close: ignored, as without the thread
+    assert bg.n_published["state"] == n
+
+
+def test_a_full_background_queue_drops_and_leaves_a_seq_gap() -> None:
+    bg = ZenohSink(zenoh_config(listen=[]), SC, background=True, background_max=1)
+    try:
+        gate = threading.Event()
+        real_put = bg._put
+
+        def slow_put(kind: str, record: Any, seq: int) -> None:
+            gate.wait(10)
+            real_put(kind, record, seq)
+
+        bg._put = slow_put  # type: ignore[method-assign]
+        for i in range(5):
+            bg.on_state(make_state(i))
+        gate.set()
+    finally:
+        bg.close()
+    # one record in the thread's put, at most one waiting: the others were dropped, seq consumed
+    assert bg.n_dropped["state"] >= 3
+    assert bg.n_published["state"] + bg.n_dropped["state"] == 5
 
 
 def test_health_arrives_in_order_with_the_states(sink: ZenohSink, endpoint: str) -> None:
@@ -386,6 +435,25 @@ def test_payload_is_the_mcap_state_message_plus_pub_envelope() -> None:
     assert set(rec) == set(schema["properties"])
     jsonschema = pytest.importorskip("jsonschema")
     jsonschema.validate(rec, schema)
+
+
+def test_payload_values_are_the_standard_library_encoding() -> None:
+    """orjson payloads: the same JSON values, key order and NaN → null as ``json.dumps`` of
+    :func:`record_to_dict`'s object (the encoding before orjson)."""
+    from hil.io.zenoh_io import record_to_dict
+
+    st = make_state(3, n=33)
+    P = np.array(st.P)
+    P[0, 1] = np.nan
+    P.setflags(write=False)
+    nan_state = dataclasses.replace(st, P=P, sigma_pos_m=float("nan"), bstar_m2_kg=float("inf"))
+    cases: list[tuple[str, Any]] = [("state", st), ("state", nan_state),
+                                    ("health", {"a": np.float64(np.nan), "b": [1, 2]})]
+    for kind, rec in cases:
+        body = to_jsonable(record_to_dict(kind, rec))
+        got = decode_payload(encode_record(rec, kind=kind, spacecraft=SC, seq=5, t_pub_unix_s=2.5))
+        want = json.loads(json.dumps({**body, "pub": got["pub"]}, allow_nan=False))
+        assert json.dumps(got) == json.dumps(want)
 
 
 def test_residual_and_health_records_match_their_schemas() -> None:

@@ -9,9 +9,10 @@ Data flow::
 The event loop also runs the filter, so the receive path must never wait for it.  Socketcan and
 udp_multicast expose a file descriptor: whenever the loop comes round, one callback reads *every*
 frame waiting on the socket (``bus.recv(0)`` until empty, :data:`_RX_BATCH` at a time) into the
-queue, and the consumer yields to the loop every :data:`_YIELD_EVERY` frames even while a backlog is
-queued.  So the kernel's receive buffer (8 MiB asked, ``net.core.rmem_max`` granted: 4 MiB here,
-about 10,000 datagrams) only has to bridge one pass of the loop, and when frames arrive faster than
+queue, and the consumer yields to the loop every :data:`_YIELD_EVERY` frames (:meth:`CanSource.recv`)
+or after every batch (:meth:`CanSource.recv_batch`, as ``hil serve`` reads) even while a backlog
+is queued.  So the kernel's receive buffer (8 MiB asked, ``net.core.rmem_max`` granted: 4 MiB
+here, about 10,000 datagrams) only has to bridge one pass of the loop, and when frames arrive faster than
 the filter takes them the backlog grows in this process's queue and is worked off afterwards.
 (python-can's ``Notifier(loop=...)`` reads one frame per pass and only when its queue is empty, so
 the kernel buffer would absorb the whole deficit: a ``hil demo`` replay at 2,000 frames/s on a 2-core

@@ -438,7 +438,7 @@ class Pipeline:
 
     def on_frame_batch(self, batch: FrameBatch, *, t_mono_ns: Any = None,
                        after: Callable[[list[StateRecord | RejectRecord]], None] | None = None,
-                       ) -> list[StateRecord | RejectRecord]:
+                       keep: bool = True) -> list[StateRecord | RejectRecord]:
         """Feed a :class:`~hil.can.codec.FrameBatch` (frames in arrival order): the same records,
         counters and sink calls, in the same order, as :meth:`on_frame` frame by frame.
 
@@ -449,7 +449,8 @@ class Pipeline:
         (None: the clock when a frame is handled).  ``after``: called with the records of each frame
         that completed samples, right after that frame (before the next one is taken), as a caller
         feeding :meth:`on_frame` would act on its result.  Returns the records of the samples
-        completed.
+        completed (``keep=False``: none are kept, for a long batch whose records only the sinks
+        need).
         """
         asm = self.assembler
         groups = decode_groups(batch, asm.timeout_s)
@@ -473,7 +474,8 @@ class Pipeline:
                 r = self.on_frame(t_list[i], ids[i], data[i], dlcs[i],
                                   t_mono_ns=None if t_mono_ns is None else t_mono_ns[i])
                 if r:
-                    out.extend(r)
+                    if keep:
+                        out.extend(r)
                     if after is not None:
                         after(r)
                 i += 1
@@ -491,7 +493,8 @@ class Pipeline:
                 counters["frames"] += 5
             t0 = self._clock() if t_mono_ns is None else t_mono_ns[last]
             rec = self._on_decoded(sample, t_list[last], t0)
-            out.append(rec)
+            if keep:
+                out.append(rec)
             if after is not None:
                 after([rec])
             i = last + 1
@@ -511,7 +514,7 @@ class Pipeline:
         if batch is None and callable(getattr(events, "frame_batch", None)):
             batch = events.frame_batch()  # type: ignore[union-attr]
         if batch is not None:
-            self.on_frame_batch(batch)
+            self.on_frame_batch(batch, keep=False)
         else:
             on_frame = self.on_frame
             for t_rx, fid, data in events:  # type: ignore[union-attr]

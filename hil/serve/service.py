@@ -42,7 +42,7 @@ MCAP_CHUNK_BYTES = 32 << 20
 ASSEMBLER_TIMEOUT_S = 1.0
 #: Frames taken from the receive queue at most at a time [frames]: the loop runs its other tasks
 #: (housekeeping, reading the socket) between two such batches.
-FEED_BATCH_MAX = 64
+FEED_BATCH_MAX = 32
 #: A batch of at least this many frames [frames] goes through the pipeline's batch path
 #: (:meth:`hil.pipeline.Pipeline.on_frame_batch`); fewer (a bus not faster than the service) frame by
 #: frame, where the batch's fixed cost would be larger than what it saves.
@@ -136,9 +136,9 @@ def enlarge_rx_buffer(bus: Any, n_bytes: int = RX_BUFFER_BYTES) -> int | None:
 
     Socketcan buses expose ``bus.socket``; udp_multicast keeps its socket at ``bus._multicast._socket``
     (python-can 4.x).  Frames wait there only until the loop next comes round:
-    :class:`~hil.io.can_source.CanSource` then drains the socket into its own queue, and its consumer
-    yields every 16 frames, so the buffer bounds one pass of the loop (a filter step, a checkpoint),
-    not a backlog.
+    :class:`~hil.io.can_source.CanSource` then drains the socket into its own queue, and the service
+    takes at most :data:`FEED_BATCH_MAX` frames between two passes, so the buffer bounds one pass of
+    the loop (a batch of filter steps, a checkpoint), not a backlog.
     """
     import socket as _socket
 
@@ -405,7 +405,7 @@ class Service:
 
         batch = FrameBatch.from_frames([fr.t_rx for fr in frames], [fr.arbitration_id for fr in frames],
                                        [fr.data for fr in frames], [fr.dlc for fr in frames])
-        self.pipe.on_frame_batch(batch, after=self._after_records)
+        self.pipe.on_frame_batch(batch, after=self._after_records, keep=False)
 
     async def _receive(self) -> None:
         assert self.source is not None
