@@ -71,7 +71,8 @@ What is measured (all on the shipped recording ``recordings/magsat-1980-02-02``,
   cannot select a private port, and ``hil`` must not import ``firmware_sim.player``: docs/design.md, layer
   rule 2,
   ``tests/test_layers.py``.)  *Throughput*: a fresh service per step, steps at increasing target
-  frame rates (about 4 s of frames each, stopping after the first step that loses frames); frames
+  frame rates (500 to 10,000 frames/s, about 4 s of frames each, stopping after the first step that
+  loses frames); frames
   lost = frames sent − ``counters.frames`` of the service's final ``/health`` record in its MCAP.
   The service reads the socket into a queue and may fall behind without losing anything, so the
   rate reported is end to end: frames received / (arrival of the step's last ``state`` at the zenoh

@@ -224,8 +224,8 @@ def _step_figures(out: dict[str, Any], health: dict[str, Any], rx_t: dict[int, f
 
 
 def service_bench(rec_dir: str | Path, work_dir: str | Path, *, rates_fps: Sequence[float] = (
-        500.0, 1000.0, 2000.0, 3000.0, 4500.0, 6000.0), step_s: float = 4.0, latency_speed: float = 600.0,
-        latency_samples: int = 300, quick: bool = False,
+        500.0, 1000.0, 2000.0, 3000.0, 4500.0, 6000.0, 8000.0, 10000.0), step_s: float = 4.0,
+        latency_speed: float = 600.0, latency_samples: int = 300, quick: bool = False,
         progress: TextIO | None = None) -> dict[str, Any]:
     """Service throughput and latency over a real cross-process bus (:mod:`hil.bench`)."""
     import importlib.util
