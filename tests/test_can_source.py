@@ -284,7 +284,9 @@ def test_a_consumer_slower_than_the_bus_loses_nothing(tmp_path: Path) -> None:
 
     The player sends 3,000 frames at up to 2,000 frames/s; the consumer holds the loop 2 ms per frame
     (a filter taking 500 frames/s), so when the replay ends most frames are still to be taken.  The
-    socket's buffer is cut to 64 KiB (a few hundred datagrams).  A source that read one frame per pass
+    socket's buffer is cut to 256 KiB (~500 frames, a quarter of a second of the replay: room for a
+    loaded machine's scheduling, far short of the backlog of more than 1,000 frames that must wait in
+    the source's queue).  A source that read one frame per pass
     of the loop, and only when its queue was empty (python-can's ``Notifier(loop=...)``, as an earlier
     version did), lost most of them here.
     """
@@ -299,7 +301,7 @@ def test_a_consumer_slower_than_the_bus_loses_nothing(tmp_path: Path) -> None:
 
     async def main() -> tuple[list[RxFrame], str, dict]:
         async with CanSource(can_bus_config("udp_multicast", group, port=port)) as src:
-            assert enlarge_rx_buffer(src.bus, 1 << 16) is not None
+            assert enlarge_rx_buffer(src.bus, 1 << 18) is not None
             proc = await asyncio.create_subprocess_exec(
                 sys.executable, "-c", SENDER, str(log), group, str(port), "400",
                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT,
