@@ -67,7 +67,7 @@ Extras
 
 Outputs (``--out``, default ``docs/paper``): ``results.json`` (every run's statistics, the aggregates,
 verdicts, timings, ``git rev-parse --short HEAD``, the machine), ``results.md`` (the tables; also
-printed), the PNGs.  Work files (recordings while needed, MCAPs while read, the error tracks as
+printed), the PNGs.  Work files (recordings while needed, the error tracks as
 ``.npz`` for ``--figures-only``) go to ``--work`` (default ``$XDG_CACHE_HOME/magnav-hil/paper``).
 
 ``--quick`` shortens every arc to :data:`QUICK_DURATION_H` h and moves every window to its second half

@@ -45,7 +45,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--out", type=Path, default=Path("docs/paper"),
                    help="output directory (default docs/paper)")
     p.add_argument("--work", type=Path, default=None,
-                   help="work directory for recordings, MCAPs and tracks "
+                   help="work directory for recordings and error tracks "
                         "(default $XDG_CACHE_HOME/magnav-hil/paper)")
     p.add_argument("--rows", nargs="+", default=None, metavar="ID",
                    help="only these row ids (e.g. table2-600km)")
