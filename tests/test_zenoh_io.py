@@ -185,7 +185,9 @@ def test_every_state_reaches_a_watcher_in_another_process_in_order(sink: ZenohSi
 
 def test_a_background_sink_publishes_every_record_in_order(endpoint: str) -> None:
     """``background=True`` (the service's sink): states and health from the publisher thread, in the
-    order they came, none lost; close() puts what still waits first."""
+    order they came, none lost; close() puts what still waits first.  The states come at 1,000 a
+    second, about what a saturated CAN bus gives (1,600 samples/s at most): zenoh drops what a burst
+    faster than the link drains leaves over (CongestionControl.DROP, by design)."""
     n = 150
     bg = ZenohSink(zenoh_config(listen=[endpoint]), SC, background=True)
     proc = _spawn(WATCHER, endpoint, SC, str(n), "20")
@@ -196,6 +198,7 @@ def test_a_background_sink_publishes_every_record_in_order(endpoint: str) -> Non
             bg.on_state(make_state(i))
             if i % 50 == 0:
                 bg.on_health({"i": i})
+            time.sleep(1e-3)
         bg.close()  # at once: what waits goes out before the session closes
         out, err = proc.communicate(timeout=30)
     finally:
@@ -256,10 +259,11 @@ def test_health_arrives_in_order_with_the_states(sink: ZenohSink, endpoint: str)
         while not (sink.has_subscribers("state") and sink.has_subscribers("health")):
             assert time.monotonic() < wait, "the watcher's subscription never reached the sink"
             time.sleep(0.05)
-        for i in range(1, n_states + 1):  # as fast as the pipeline can emit: bursts batch up
+        for i in range(1, n_states + 1):  # bursts of ten, up to 5,000 states a second: they batch up
             sink.on_state({"t_unix_utc_s": float(i)})
             if i % every == 0:
                 sink.on_health({"t_unix_utc_s": float(i), "counters": {"samples_processed": i}})
+                time.sleep(2e-3)  # unpaced, thousands of puts back to back can outrun the link (DROP)
         wait = time.monotonic() + 20.0
         while len(got) < n_states // every and time.monotonic() < wait:
             time.sleep(0.05)

@@ -14,11 +14,13 @@ the estimator.  A bench user needs the opposite: the filter keeps estimating and
 MCAP is the record of truth, docs/guide/service.md: a zenoh peer gone, the service keeps estimating and
 recording), and a slow watcher may lose samples, which it sees as ``seq`` gaps and can recover
 with a query on ``.../latest``.  The links are reliable (TCP), so on a healthy loopback link
-nothing is lost.  Batching stays on (``express=False``): zenoh flushes a batch as soon as its
-transmit task runs, so the latency is the same as with ``express=True`` (measured: median about
-0.3 ms between processes either way), but with ``express=True`` every put needs a queue slot of
-its own, and on a CPU-starved machine (two busy processes on two cores) DROP then lost a few
-states in 2,000 within zenoh's 1 ms ``wait_before_drop``; batched, none were lost.
+nothing is lost at the service's rates (at most 1,600 samples/s from a saturated CAN bus; a burst
+of thousands of puts back to back can outrun the link and be dropped).  Batching stays on
+(``express=False``): zenoh flushes a batch as soon as its transmit task runs, so the latency is
+the same as with ``express=True`` (measured: median about 0.3 ms between processes either way),
+but with ``express=True`` every put needs a queue slot of its own, and on a CPU-starved machine
+(two busy processes on two cores) DROP then lost a few states in 2,000 within zenoh's 1 ms
+``wait_before_drop``; batched, none were lost.
 
 **Never raising into the pipeline.** Publishing with no peer present costs one routing lookup; a
 peer that disappears is dropped by zenoh; any exception from encoding or from zenoh (for
