@@ -167,6 +167,11 @@ class FoxgloveChannels:
         self._queue.append((who, t, np.asarray(r_j2000_m, dtype=np.float64), log_time_ns,
                             None if p_rr_m2 is None else np.asarray(p_rr_m2, dtype=np.float64)))
 
+    @staticmethod
+    def position_topics(who: str) -> tuple[str, str, str]:
+        """The topics of one position's three messages (:meth:`take`), in their order."""
+        return f"/foxglove/location/{who}", "/foxglove/tf", "/foxglove/scene"
+
     def __len__(self) -> int:
         """Positions queued and not yet taken."""
         return len(self._queue)
@@ -217,9 +222,10 @@ class FoxgloveChannels:
             tfs.insert(0, fm.FrameTransform(timestamp=stamp, parent_frame_id="J2000", child_frame_id="ITRF",
                                             translation=self._zero,
                                             rotation=fm.Quaternion(x=qx, y=qy, z=qz, w=qw)))
-        return [(f"/foxglove/location/{who}", log_time_ns, fix.encode()),
-                ("/foxglove/tf", log_time_ns, fm.FrameTransforms(transforms=tfs).encode()),
-                ("/foxglove/scene", log_time_ns, self._scene(who, stamp, r, log_time_ns))]
+        loc, tf, scene = self.position_topics(who)
+        return [(loc, log_time_ns, fix.encode()),
+                (tf, log_time_ns, fm.FrameTransforms(transforms=tfs).encode()),
+                (scene, log_time_ns, self._scene(who, stamp, r, log_time_ns))]
 
     def _strip(self, who: str, stamp: Any) -> Any:
         fm = self._fm

@@ -93,8 +93,6 @@ class McapSink(Sink):
             from hil.io.foxglove_channels import FoxgloveChannels
 
             self._fox = FoxgloveChannels(self._write_raw)
-            self._fox_topics = {who: (f"/foxglove/location/{who}", "/foxglove/tf", "/foxglove/scene")
-                                for who in ("estimate", "truth")}
             for topic, name, encoding, data in self._fox.schemas():
                 sid = self._w.register_schema(name=name, encoding=encoding, data=data)
                 self._channels[topic] = self._w.register_channel(topic=topic, message_encoding=encoding,
@@ -142,17 +140,12 @@ class McapSink(Sink):
                 raise TransportError(f"MCAP write to {self.path} failed: {exc}") from None
         else:
             held.append((topic, log_time_ns, data))
-        counts = self.counts
-        counts[topic] = counts.get(topic, 0) + 1
-        self._since_flush += 1
-        if self._since_flush >= self.flush_every_messages or \
-                time.monotonic() - self._t_flush >= self.flush_interval_s:
-            self._cadence_flush()
+        self._count(topic)
         if self._release_due:
             self._release()
 
     def _count(self, topic: str) -> None:
-        """Count one message (a queued position's); at the flush cadence, flush after it."""
+        """Count one message (written, held or a queued position's); at the flush cadence, flush after it."""
         self.counts[topic] = self.counts.get(topic, 0) + 1
         self._since_flush += 1
         if self._since_flush >= self.flush_every_messages or \
@@ -176,7 +169,7 @@ class McapSink(Sink):
         self._fox.position(who, t, r, log_time_ns, p_rr)
         if self._held is None:
             self._held = []
-        for topic in self._fox_topics[who]:  # its three messages, counted now
+        for topic in self._fox.position_topics(who):  # its three messages, counted now
             self._held.append(None)
             self._count(topic)
         if self._release_due or len(self._fox) >= FOX_BLOCK:

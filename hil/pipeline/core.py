@@ -191,12 +191,16 @@ class Pipeline:
         return self._after_frame(t_rx, int(msg.arbitration_id), data, int(msg.dlc), t0,
                                  self.assembler.push_message(msg))
 
-    def _after_frame(self, t_rx: float, fid: int, data: bytes, dlc: int, t0: int,
-                     events: list[MagSample | Reject]) -> list[StateRecord | RejectRecord]:
+    def _count_frame(self, t_rx: float, fid: int, data: bytes, dlc: int) -> None:
+        """One frame received: its receive time kept, counted, and its record to the sinks."""
         self._last_rx = t_rx
         idx = self.counters["frames"]
         self.counters["frames"] += 1
         self._emit("on_frame", records.FrameRecord(idx, t_rx, self._mission_time(t_rx), fid, data, dlc))
+
+    def _after_frame(self, t_rx: float, fid: int, data: bytes, dlc: int, t0: int,
+                     events: list[MagSample | Reject]) -> list[StateRecord | RejectRecord]:
+        self._count_frame(t_rx, fid, data, dlc)
         out: list[StateRecord | RejectRecord] = []
         for ev in events:
             if isinstance(ev, MagSample):
@@ -482,12 +486,8 @@ class Pipeline:
                 continue
             last = i + 4
             if frames_wanted:
-                emit, mission = self._emit, self._mission_time
                 for k in range(i, last + 1):
-                    self._last_rx = t_k = t_list[k]
-                    idx = counters["frames"]
-                    counters["frames"] += 1
-                    emit("on_frame", records.FrameRecord(idx, t_k, mission(t_k), ids[k], data[k], dlcs[k]))
+                    self._count_frame(t_list[k], ids[k], data[k], dlcs[k])
             else:
                 self._last_rx = t_list[last]
                 counters["frames"] += 5
