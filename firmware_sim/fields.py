@@ -56,7 +56,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.signal import lfilter
 
 from hil.geomag.external import dipole_axis_itrf  # a definition (d̂ = −(g₁¹, h₁¹, g₁⁰)/|·|), not a model
 from hil.geomag.igrf import IGRFModel, field_itrf_nT
@@ -187,12 +186,13 @@ def external_amplitude_nT(t_s: ArrayLike, amplitude_nT: float, period_s: float,
     if t.size:
         u[0] = sigma * xi[0]
         u[1:] = sigma * np.sqrt(1.0 - phi**2) * xi[1:]
-    if t.size > 1 and np.allclose(phi, phi[0], rtol=1e-12, atol=0.0):
-        x = lfilter([1.0], [1.0, -float(phi[0])], u)  # uniform times: x_k = φ x_{k−1} + u_k
-    else:
-        x = u.copy()
-        for k in range(1, t.size):  # irregular times: the same recursion, scalar per time step
-            x[k] = phi[k - 1] * x[k - 1] + u[k]
+    # x_k = φ_k x_{k−1} + u_k, one φ for uniform times (to 1e-12), scalar per time step
+    steps = [float(phi[0])] * (t.size - 1) if t.size > 1 and np.allclose(phi, phi[0], rtol=1e-12, atol=0.0) \
+        else phi.tolist()
+    xs = u.tolist()
+    for k in range(1, t.size):
+        xs[k] = steps[k - 1] * xs[k - 1] + xs[k]
+    x = np.array(xs, dtype=np.float64)
     wave = 0.5 * amplitude_nT * (1.0 - np.cos(2.0 * math.pi * t / period_s + phase))
     return np.asarray(wave + x)
 

@@ -230,9 +230,9 @@ class ReviewSink(Sink):
         self.topics: dict[str, list[dict[str, Any]]] = {}
 
     def _keep(self, topic: str, message: tuple[int, dict[str, Any]]) -> None:
-        from hil.io.schemas import encode_json
+        from hil.io.schemas import decode_json, encode_json
 
-        self.topics.setdefault(topic, []).append(json.loads(encode_json(message[1])))
+        self.topics.setdefault(topic, []).append(decode_json(encode_json(message[1])))
 
     def on_reject(self, rec: Any) -> None:
         from hil.io import schemas

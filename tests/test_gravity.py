@@ -182,3 +182,32 @@ def test_gradient_matches_central_differences(jgm3: GravityField, positions_m: n
     # Hessian of a potential: symmetric; outside the masses harmonic, so trace zero (Laplace)
     np.testing.assert_array_equal(g, np.swapaxes(g, 1, 2))
     assert np.abs(np.trace(g, axis1=1, axis2=2)).max() <= 1e-13 * np.abs(g).max()
+
+
+def test_front_doors_keep_the_coefficient_sets_and_agree_bit_for_bit(jgm3: GravityField,
+                                                                      positions_m: np.ndarray) -> None:
+    """The front doors build a truncation's coefficient sets once (a truth integration calls them at
+    every step) and give what sets built afresh for the call give, to the bit, for every truncation
+    and after another truncation was asked for in between."""
+    from hil.physics.gravity import (
+        _acceleration_batch,
+        _acceleration_gradient_batch,
+        _derivative_sets,
+        derivative_coefficients,
+        recursion_tables,
+    )
+
+    ta, tb, tsect = recursion_tables(jgm3.max_degree + 2)
+    r = np.ascontiguousarray(positions_m)
+    for degree, order in DEGREES + [(4, 4)]:
+        g1, g2 = derivative_coefficients(jgm3.c, jgm3.s, degree, order, True)
+        fresh_a = _acceleration_batch(r, jgm3.gm_m3_s2, jgm3.radius_m, g1, degree, order, ta, tb, tsect)
+        fresh_ag = _acceleration_gradient_batch(r, jgm3.gm_m3_s2, jgm3.radius_m, g1, g2, degree, order,
+                                                ta, tb, tsect)
+        np.testing.assert_array_equal(acceleration_itrf_m_s2(r, jgm3, degree, order), fresh_a)
+        a, g = acceleration_and_gradient_itrf(r, jgm3, degree, order)
+        np.testing.assert_array_equal(a, fresh_ag[0])
+        np.testing.assert_array_equal(g, fresh_ag[1])
+        kept, _ = _derivative_sets(jgm3, degree, order, False)
+        assert kept is _derivative_sets(jgm3, degree, order, False)[0]
+        assert not kept.flags.writeable

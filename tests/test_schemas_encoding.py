@@ -30,3 +30,24 @@ def test_non_finite_numbers_and_numpy_values() -> None:
                                             "a": [[1.0, None], [3.0, 4.0]]}
     with pytest.raises(TypeError):
         encode_json({"x": object()})
+
+
+def test_decode_json_reads_what_encode_json_wrote_and_old_nan_literals() -> None:
+    """``decode_json`` gives the standard library's values for the messages' JSON (the floats to the
+    bit), and reads the ``NaN``/``Infinity`` literals that ``json.dumps`` writes, which orjson refuses."""
+    import json
+    import math
+
+    import numpy as np
+
+    from hil.io.schemas import decode_json, encode_json
+
+    rng = np.random.default_rng(7)
+    msg = {"t_s": 1234.5, "x": rng.standard_normal(33) * 10.0 ** rng.integers(-300, 300, 33),
+           "P": rng.standard_normal((4, 4)), "n": 2**62, "flags": ["a", "b"], "missing": math.nan}
+    data = encode_json(msg)
+    assert decode_json(data) == json.loads(data)
+    assert decode_json(data)["missing"] is None
+    old = json.dumps({"nis": math.nan, "hi": math.inf, "v": 0.1})
+    back = decode_json(old)
+    assert math.isnan(back["nis"]) and back["hi"] == math.inf and back["v"] == 0.1

@@ -286,3 +286,27 @@ def test_orbital_fluctuation_has_the_orbital_period() -> None:
     np.testing.assert_allclose(f.std(axis=0), 15.0 / math.sqrt(2), rtol=0.01)  # 3 whole periods
     shifted = orbital_fluctuation_body_nT(t + period, 15.0, period, rng_for(1, "orbital"))
     np.testing.assert_allclose(shifted, f, atol=1e-9)
+
+
+def test_external_walk_is_the_gauss_markov_recursion_on_uniform_and_irregular_times() -> None:
+    """The external field's random part is x₀ = σ ξ₀, x_k = φ x_{k−1} + σ √(1 − φ²) ξ_k with
+    φ = e^{−Δt/τ}: checked term by term against the draws (same generator state), on a uniform grid
+    and on an irregular one, to the rounding of the recursion itself."""
+    from firmware_sim.fields import (
+        EXTERNAL_WALK_SIGMA_FRACTION,
+        EXTERNAL_WALK_TAU_FRACTION,
+        external_amplitude_nT,
+    )
+
+    amp, period = 20.0, 5400.0
+    sigma, tau = EXTERNAL_WALK_SIGMA_FRACTION * amp, EXTERNAL_WALK_TAU_FRACTION * period
+    for t in (np.arange(2000) * 12.0, np.cumsum(np.random.default_rng(3).uniform(5.0, 60.0, 2000))):
+        q = external_amplitude_nT(t, amp, period, np.random.default_rng(11))
+        rng = np.random.default_rng(11)
+        phase = rng.uniform(0.0, 2.0 * math.pi)
+        xi = rng.standard_normal(t.shape[0])
+        x = q - 0.5 * amp * (1.0 - np.cos(2.0 * math.pi * t / period + phase))
+        phi = np.exp(-np.diff(t) / tau)
+        assert abs(x[0] - sigma * xi[0]) <= 1e-11 * amp
+        np.testing.assert_allclose(x[1:], phi * x[:-1] + sigma * np.sqrt(1.0 - phi**2) * xi[1:],
+                                   rtol=0.0, atol=1e-11 * amp)

@@ -301,7 +301,7 @@ def _read(path: str | Path, topics: set[str] | None, decode: bool = True) -> Mca
             return
         if topic not in schemas and schema is not None and schema.encoding == "jsonschema":
             schemas[topic] = json.loads(schema.data)
-        out.setdefault(topic, []).append(json.loads(message.data) if decode and is_json else message.data)
+        out.setdefault(topic, []).append(S.decode_json(message.data) if decode and is_json else message.data)
         times.setdefault(topic, []).append(int(message.log_time))
 
     try:

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import base64
 import datetime as _dt
+import json
 import math
 from typing import Any
 
@@ -41,6 +42,7 @@ __all__ = [
     "JSON_SCHEMA_DIALECT",
     "SCHEMAS",
     "TOPICS",
+    "decode_json",
     "encode_json",
     "error_message",
     "frame_message",
@@ -244,6 +246,16 @@ def encode_json(msg: dict[str, Any]) -> bytes:
     values read back are those of the standard library's encoding); NaN and ±inf become ``null``, as
     JSON has no NaN.  A float64 array is encoded as the list of its values, row-major nesting kept."""
     return orjson.dumps(msg, default=_default, option=_OPTIONS)
+
+
+def decode_json(data: bytes | str) -> Any:
+    """A message's JSON back as Python values (orjson; floats parsed to the same doubles as the standard
+    library's).  JSON that orjson refuses but the standard library reads (``NaN``, ``Infinity``, as
+    files written by ``json.dumps`` may hold) is read by the standard library."""
+    try:
+        return orjson.loads(data)
+    except orjson.JSONDecodeError:
+        return json.loads(data)
 
 
 def _status_flags(status: int) -> list[str]:

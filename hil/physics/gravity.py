@@ -38,10 +38,11 @@ or N+2 (gradient) and 3 (or 3 + 6) dot products:
 The gradient is analytic (exact up to rounding) for any degree and order, and its trace vanishes
 (Laplace) — a property the tests check.
 
-Numba layout, for a fused filter kernel to reuse: :func:`derivative_coefficients` (once per call,
-coefficients as arguments) → per point :func:`acceleration_point` / :func:`acceleration_gradient_point`
-(with caller-supplied scratch ``v, w`` and output buffers), and the outer batch kernels loop over the N
-points inside numba.  Recursion tables come from :func:`recursion_tables` (pure function of the degree).
+Numba layout, for a fused filter kernel to reuse: :func:`derivative_coefficients` (once per model and
+truncation, coefficients as arguments; the front doors keep them) → per point
+:func:`acceleration_point` / :func:`acceleration_gradient_point` (with caller-supplied scratch ``v, w``
+and output buffers), and the outer batch kernels loop over the N points inside numba.  Recursion tables
+come from :func:`recursion_tables` (pure function of the degree).
 
 Frames: everything here is in the Earth-fixed frame of the coefficients (ITRF).  Rotating an inertial
 (J2000) position in and the acceleration back out is the caller's business;
@@ -384,10 +385,9 @@ def acceleration_gradient_point(r: NDArray[np.float64], gm: float, radius: float
 
 
 @njit(cache=True)
-def _acceleration_batch(r: NDArray[np.float64], gm: float, radius: float, c: NDArray[np.float64],
-                        s: NDArray[np.float64], degree: int, order: int, ta: NDArray[np.float64],
+def _acceleration_batch(r: NDArray[np.float64], gm: float, radius: float, g1: NDArray[np.float64],
+                        degree: int, order: int, ta: NDArray[np.float64],
                         tb: NDArray[np.float64], tsect: NDArray[np.float64]) -> NDArray[np.float64]:
-    g1, _ = derivative_coefficients(c, s, degree, order, False)
     v = np.zeros((degree + 2, degree + 2))
     w = np.zeros((degree + 2, degree + 2))
     out = np.empty((r.shape[0], 3))
@@ -397,11 +397,10 @@ def _acceleration_batch(r: NDArray[np.float64], gm: float, radius: float, c: NDA
 
 
 @njit(cache=True)
-def _acceleration_gradient_batch(r: NDArray[np.float64], gm: float, radius: float, c: NDArray[np.float64],
-                                 s: NDArray[np.float64], degree: int, order: int, ta: NDArray[np.float64],
+def _acceleration_gradient_batch(r: NDArray[np.float64], gm: float, radius: float, g1: NDArray[np.float64],
+                                 g2: NDArray[np.float64], degree: int, order: int, ta: NDArray[np.float64],
                                  tb: NDArray[np.float64], tsect: NDArray[np.float64]
                                  ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    g1, g2 = derivative_coefficients(c, s, degree, order, True)
     v = np.zeros((degree + 3, degree + 3))
     w = np.zeros((degree + 3, degree + 3))
     out_a = np.empty((r.shape[0], 3))
@@ -415,6 +414,18 @@ def _acceleration_gradient_batch(r: NDArray[np.float64], gm: float, radius: floa
 # ----------------------------------------------------------------------------------------------
 # public vectorised front door
 # ----------------------------------------------------------------------------------------------
+
+
+@functools.lru_cache(maxsize=16)
+def _derivative_sets(field: GravityField, degree: int, order: int, with_gradient: bool
+                     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """:func:`derivative_coefficients` of ``field`` (read-only), built once per truncation: a call of
+    the front doors below then costs the series at its points alone (at 70×70 the sets cost about ten
+    times one point's acceleration)."""
+    g1, g2 = derivative_coefficients(field.c, field.s, degree, order, with_gradient)
+    g1.setflags(write=False)
+    g2.setflags(write=False)
+    return g1, g2
 
 
 def _check_degree_order(field: GravityField, degree: int, order: int) -> None:
@@ -457,7 +468,8 @@ def acceleration_itrf_m_s2(r_itrf_m: NDArray[np.float64], field: GravityField, d
     _check_degree_order(field, degree, order)
     r, single = _as_points(r_itrf_m)
     ta, tb, tsect = recursion_tables(max(field.max_degree + 2, degree + 2))
-    a = _acceleration_batch(r, field.gm_m3_s2, field.radius_m, field.c, field.s, degree, order, ta, tb, tsect)
+    g1, _ = _derivative_sets(field, degree, order, False)
+    a = _acceleration_batch(r, field.gm_m3_s2, field.radius_m, g1, degree, order, ta, tb, tsect)
     return a[0] if single else a
 
 
@@ -483,7 +495,8 @@ def acceleration_and_gradient_itrf(r_itrf_m: NDArray[np.float64], field: Gravity
     _check_degree_order(field, degree, order)
     r, single = _as_points(r_itrf_m)
     ta, tb, tsect = recursion_tables(max(field.max_degree + 2, degree + 2))
-    a, g = _acceleration_gradient_batch(r, field.gm_m3_s2, field.radius_m, field.c, field.s, degree, order,
+    g1, g2 = _derivative_sets(field, degree, order, True)
+    a, g = _acceleration_gradient_batch(r, field.gm_m3_s2, field.radius_m, g1, g2, degree, order,
                                         ta, tb, tsect)
     return (a[0], g[0]) if single else (a, g)
 
