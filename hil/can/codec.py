@@ -305,7 +305,7 @@ class FrameBatch:
     """Frames as arrays, in arrival order: ``t_s`` (N,) receive (or mission) time [s],
     ``arbitration_id`` (N,) int64, ``dlc`` (N,) int64, ``data`` the N payloads as ``bytes``, and
     ``payload`` (N, 8) uint8 (a payload's first 8 bytes, zero-padded; meaningful where
-    ``len(data[k]) == 8``).  :meth:`SampleAssembler.push_batch` and
+    ``len(data[k]) == 8``).  :func:`decode_groups`, :meth:`hil.pipeline.Pipeline.on_frame_batch` and
     :meth:`hil.pipeline.Pipeline.run` take it."""
 
     t_s: NDArray[np.float64]

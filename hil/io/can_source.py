@@ -573,16 +573,22 @@ class CanSource:
             self.n_remote_frames += 1
         return frame
 
-    async def recv_batch(self, max_frames: int = _RX_BATCH) -> list[RxFrame]:
-        """The next frame and those queued behind it, at most ``max_frames`` (waits for the first);
-        raises StopAsyncIteration once closed and everything queued was taken, TransportError for a
-        bus error (after the frames queued before it).  Lets the loop run its other tasks after a
-        batch of more than one frame, as :meth:`recv` does every :data:`_YIELD_EVERY` frames."""
+    def _open_queue(self) -> asyncio.Queue[Any]:
+        """The receive queue, the source started (StopAsyncIteration once closed, TransportError for
+        a bus error held back), with the backlog's maximum updated."""
         self._check_open()
         self.start()
         assert self._reader is not None
         q = self._reader.buffer
         self.backlog_max = max(self.backlog_max, q.qsize())
+        return q
+
+    async def recv_batch(self, max_frames: int = _RX_BATCH) -> list[RxFrame]:
+        """The next frame and those queued behind it, at most ``max_frames`` (waits for the first);
+        raises StopAsyncIteration once closed and everything queued was taken, TransportError for a
+        bus error (after the frames queued before it).  Lets the loop run its other tasks after a
+        batch of more than one frame, as :meth:`recv` does every :data:`_YIELD_EVERY` frames."""
+        q = self._open_queue()
         frames = [self._frame_of(await q.get())]
         while len(frames) < max_frames and not q.empty():
             item = q.get_nowait()
@@ -599,11 +605,7 @@ class CanSource:
 
     async def recv(self, timeout_s: float | None = None) -> RxFrame | None:
         """The next frame, or None after ``timeout_s`` without one; raises StopAsyncIteration once closed."""
-        self._check_open()
-        self.start()
-        assert self._reader is not None
-        q = self._reader.buffer
-        self.backlog_max = max(self.backlog_max, q.qsize())
+        q = self._open_queue()
         try:
             item: Any = await (q.get() if timeout_s is None else asyncio.wait_for(q.get(), timeout_s))
         except TimeoutError:

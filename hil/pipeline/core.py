@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from hil.can.codec import FrameBatch, MagSample, Reject, SampleAssembler, decode_groups
+from hil.can.codec import FRAMES_PER_SAMPLE, FrameBatch, MagSample, Reject, SampleAssembler, decode_groups
 from hil.errors import DataError, EstimationError, TransportError
 from hil.estimation.acquisition import ModeController, ModeEvent
 from hil.estimation.tuning import orbit_period_s, resolve_filter_spec
@@ -484,13 +484,13 @@ class Pipeline:
                         after(r)
                 i += 1
                 continue
-            last = i + 4
+            last = i + FRAMES_PER_SAMPLE - 1
             if frames_wanted:
                 for k in range(i, last + 1):
                     self._count_frame(t_list[k], ids[k], data[k], dlcs[k])
             else:
                 self._last_rx = t_list[last]
-                counters["frames"] += 5
+                counters["frames"] += FRAMES_PER_SAMPLE
             t0 = self._clock() if t_mono_ns is None else t_mono_ns[last]
             rec = self._on_decoded(sample, t_list[last], t0)
             if keep:

@@ -436,7 +436,7 @@ class Service:
                              "skipped")
                     gate = None
             if k < len(frames):
-                self._feed_many(frames[k:] if k else frames)
+                self._feed_many(frames[k:])
 
     def _idle_due(self, now: float) -> bool:
         """:func:`idle_exit_due` for the service's receive queue (idle counting starts with the first
