@@ -6,7 +6,7 @@ mean and covariance must agree to ≤ 1e-9 relative (a component's difference ag
 acquisition (κ switching, underweighting), the gate, the step detector and the ring-current state;
 a variant adds degree-1 consider parameters (switched on during the run), RSW process noise and
 three vector-bias states; another the derived field-model corrections and rotation without the ring
-current; the EKF runs the benchmark case.
+current, for the UKF and the EKF; the EKF runs the benchmark case.
 """
 
 from __future__ import annotations
@@ -118,6 +118,35 @@ def test_ukf_field_corrections_and_rotation_match_reference(scenario: Scenario,
     n_corr = 24 if measurement is None else 48  # degrees 1–4 (scalar) or 1–6 (vector)
     assert (lay.n_consider, lay.n_rotation, lay.n_external) == (n_corr, 1, 0) and f_cmp.consider is None
     assert float(np.abs(np.array(ref.x)[-1, lay.consider]).max()) > 0.0  # the corrections moved
+    _assert_agree(cmp_, ref)
+
+
+@pytest.mark.parametrize("measurement", [None, "vector"])
+def test_ekf_field_corrections_and_rotation_match_reference(scenario: Scenario, measurement: str | None,
+                                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    """The EKF with the derived field-model error: its measurement with the corrections and the rotation
+    runs in the compiled kernel (every update), and agrees with the reference's numpy Jacobian."""
+    import hil.estimation.compiled as compiled
+
+    calls = []
+    kernel = compiled.ekf_corrected_measurement_kernel
+
+    def counted(*args: Any) -> Any:
+        calls.append(1)
+        return kernel(*args)
+
+    f = replace(scenario.filter, type="ekf", estimate_external_field=False, measurement=measurement,
+                estimate_bias="xyz" if measurement else scenario.filter.estimate_bias, acquisition=False,
+                initial_position_error_km=(1.0, -1.0, 1.0), initial_velocity_error_m_s=(1.0, 1.0, -1.0),
+                sigma_position_km=10.0, sigma_velocity_m_s=10.0)
+    sc = replace(scenario, filter=f)
+    ref, _ = _run(sc, "reference", 120)
+    monkeypatch.setattr(compiled, "ekf_corrected_measurement_kernel", counted)
+    cmp_, f_cmp = _run(sc, "compiled", 120)
+    lay = build_filter(sc).layout
+    assert lay.n_consider > 0 and lay.n_rotation == 1 and f_cmp.consider is None
+    assert len(calls) == f_cmp.n_updates + f_cmp.n_rejected > 0
+    assert float(np.abs(np.array(ref.x)[-1, lay.consider]).max()) > 1.0  # nT: the corrections moved
     _assert_agree(cmp_, ref)
 
 

@@ -1,8 +1,10 @@
 """The output-side error of a state against the truth (:func:`hil.io.truth.state_error`).
 
-The NEES are solved by ``np.linalg.solve``'s own kernel: the values are those of ``np.linalg.solve``
-bit for bit, also for covariances as ill-conditioned as a filter's (positions in m, velocities in
-m/s, strongly correlated), and NaN for a singular one.
+The NEES are solved by Gaussian elimination with partial pivoting in a compiled kernel
+(:func:`hil.estimation.consistency.state_error_terms`). Two backward-stable solves of the same system
+differ by at most about κ(P) ε relative, so the values are held to ``np.linalg.solve``'s within
+64 κ ε, also for covariances as ill-conditioned as a filter's (positions in m, velocities in m/s,
+strongly correlated); NaN for a singular one.
 """
 
 from __future__ import annotations
@@ -50,8 +52,9 @@ def test_state_error_matches_the_reference_formulas(n: int) -> None:
         e = state_error(_state(float(table.t_ms[k]) / 1000.0, r, v, P), r_t, v_t)
         dr, dv = r - r_t, v - v_t
         d6 = np.concatenate([dr, dv])
-        assert e.nees_pos == float(dr @ np.linalg.solve(P[:3, :3], dr))  # the same kernel: exact
-        assert e.nees == float(d6 @ np.linalg.solve(P[:6, :6], d6))
+        for got, A, d in ((e.nees_pos, P[:3, :3], dr), (e.nees, P[:6, :6], d6)):
+            tol = 64.0 * np.linalg.cond(A) * np.finfo(float).eps
+            assert got == pytest.approx(float(d @ np.linalg.solve(A, d)), rel=tol)
         M = rsw_matrix(r_t, v_t)
         np.testing.assert_allclose(e.rsw_km, M @ dr / 1000.0, rtol=0, atol=1e-15 * np.linalg.norm(r_t))
         s3 = 3.0 * np.sqrt(np.diag(M @ P[:3, :3] @ M.T)) / 1000.0

@@ -25,7 +25,10 @@ kernel call on arrays, with no per-step small-array numpy work between them.
 * **EKF predict** (:func:`~hil.estimation.compiled_ekf.ekf_predict_kernel`): state and variational
   equations by the same RK4, Φ and Γ assembled, ``P̄ = Φ P Φᵀ + Γ Q Γᵀ``, ``C = P Φᵀ``, Cholesky.
   **EKF update** (:func:`~hil.estimation.compiled_ekf.ekf_measurement_kernel`): ``h``, ``H`` (analytic
-  field gradient, ring current), ``H P̄ Hᵀ`` and ``P̄ Hᵀ``.
+  field gradient, ring current), ``H P̄ Hᵀ`` and ``P̄ Hᵀ``; with field-model corrections
+  (:func:`~hil.estimation.compiled_ekf.ekf_corrected_measurement_kernel`) their unit fields are the
+  columns of H and, as in the reference, the central difference of their sum over ±1 m enters its
+  position columns.
 * **Posterior** (:func:`~hil.estimation.compiled_ukf.ukf_posterior_kernel`,
   :func:`~hil.estimation.compiled_ekf.ekf_posterior_kernel`): ``x̂ = x̄ + K ν``, ``P̂`` (eq. 15, the
   Schmidt form with consider states, or the EKF's Joseph form), symmetrised and factored.
@@ -40,12 +43,11 @@ the measurement model's own per-sample cache (vectorised ahead by cadence), hand
 
 Everything the compiled kernels cannot decide is left to the reference code, which stays the
 definition: a covariance that is not positive definite (the reference repair from the kernel's
-matrix), a singular RSW noise covariance, the EKF's measurement with field-model corrections (its
-Jacobian differences the numpy basis), a correction degree above the field model's, the
-``sigma_update = "reuse"`` variant, and any model that is not
-one of the orbit filter's own (e.g. a test's random walk).  The compiled path then gives the
-reference's result for that step.  Differences otherwise are rounding: sums in a different order
-(``tests/test_compiled_filter.py`` checks ≤ 1e-9 relative against the reference on a recording).
+matrix), a singular RSW noise covariance, a correction degree above the field model's, the
+``sigma_update = "reuse"`` variant, and any model that is not one of the orbit filter's own (e.g. a
+test's random walk).  The compiled path then gives the reference's result for that step.
+Differences otherwise are rounding: sums in a different order (``tests/test_compiled_filter.py`` checks
+≤ 1e-9 relative against the reference on a recording).
 
 Select with :func:`hil.estimation.setup.build_filter` (``implementation = "compiled"``, the default,
 or ``"reference"``).
@@ -61,7 +63,12 @@ from numpy.typing import NDArray
 
 from hil.estimation import compiled_ukf
 from hil.estimation.compiled_common import body_from_itrf_kernel, cholesky_lower
-from hil.estimation.compiled_ekf import ekf_measurement_kernel, ekf_posterior_kernel, ekf_predict_kernel
+from hil.estimation.compiled_ekf import (
+    ekf_corrected_measurement_kernel,
+    ekf_measurement_kernel,
+    ekf_posterior_kernel,
+    ekf_predict_kernel,
+)
 from hil.estimation.compiled_stages import CompiledProcess, StageArrays
 from hil.estimation.ekf import ExtendedKalmanFilter
 from hil.estimation.field_measurement import CorrectionTables, FieldMeasurementModel
@@ -119,8 +126,23 @@ class _CompiledSteps(GatedFilter):
     process: Any
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
+        #: The model's correction tables (None: none) and degree, with their kernel arguments.
+        self._tables: tuple[CorrectionTables | None, int, tuple[Any, ...]] | None = None
         super().__init__(*args, **kwargs)
         self._cp = CompiledProcess(self.process) if type(self.process) is OrbitProcessModel else None
+
+    def _kernel_tables(self, tab: CorrectionTables | None, nmax: int
+                       ) -> tuple[int, NDArray[np.int64], FloatArray, FloatArray, int]:
+        """``(first state, (k, j, i, n, m) (5, E), v (E,), cb_rot, ψ state)`` of ``tab`` (no corrections:
+        None), the kernels' arguments for it, kept while the model's tables stay the same."""
+        tabs = self._tables
+        if tabs is None or tabs[0] is not tab or tabs[1] != nmax:
+            t = CorrectionTables.empty(nmax) if tab is None else tab
+            k, j, i, nn, mm, v = t.entries()
+            packed = (t.start, np.ascontiguousarray(np.stack((k, j, i, nn, mm)), dtype=np.int64),
+                      np.ascontiguousarray(v, dtype=np.float64), t.cb_rot, t.i_rot)
+            tabs = self._tables = (tab, nmax, packed)
+        return tabs[2]
 
     def set_state(self, state: FilterState) -> RepairRecord | None:
         rep = super().set_state(state)
@@ -160,8 +182,6 @@ class CompiledUKF(_CompiledSteps, UnscentedKalmanFilter):
         self._scratch: tuple[FloatArray, FloatArray, FloatArray] | None = None
         #: Scratch of the prediction kernel with redrawn updates: the propagated points, the noise root.
         self._predict_scratch: tuple[FloatArray, FloatArray] | None = None
-        #: The model's correction tables (None: none) and degree, with their kernel arguments.
-        self._tables: tuple[CorrectionTables | None, int, tuple[Any, ...]] | None = None
         super().__init__(*args, **kwargs)
 
     # -------------------------------------------------------------- predict
@@ -225,11 +245,7 @@ class CompiledUKF(_CompiledSteps, UnscentedKalmanFilter):
             return super()._update_checked(y, R, model, t_s, m)
         M, A, cb, _, i_bias, n_obs, i_ext, axis, qi, _, tab = inputs
         nmax = model.igrf.nmax
-        tabs = self._tables
-        if tabs is None or tabs[0] is not tab or tabs[1] != nmax:
-            packed = self._packed_tables(CorrectionTables.empty(nmax) if tab is None else tab)
-            tabs = self._tables = (tab, nmax, packed)
-        i_corr, ent_idx, ent_v, cb_rot, i_rot = tabs[2]
+        i_corr, ent_idx, ent_v, cb_rot, i_rot = self._kernel_tables(tab, nmax)
         x = self._x
         n = x.shape[0]
         scr = self._scratch
@@ -269,14 +285,6 @@ class CompiledUKF(_CompiledSteps, UnscentedKalmanFilter):
         return UpdateResult(self._t, True, dec.reason, nis, dec.threshold, 1, nu, y_pred, S, S_nom, nis_nom,
                             K, () if rep is None else (rep,), "redrawn", constrained)
 
-    @staticmethod
-    def _packed_tables(tab: CorrectionTables) -> tuple[int, NDArray[np.int64], FloatArray, FloatArray, int]:
-        """``(first state, (k, j, i, n, m) (5, E), v (E,), cb_rot, ψ state)`` of ``tab``: its arguments of
-        :func:`~hil.estimation.compiled_ukf.ukf_scalar_update_kernel`."""
-        k, j, i, nn, mm, v = tab.entries()
-        return (tab.start, np.ascontiguousarray(np.stack((k, j, i, nn, mm)), dtype=np.int64),
-                np.ascontiguousarray(v, dtype=np.float64), tab.cb_rot, tab.i_rot)
-
     def _posterior(self, K: FloatArray, S: FloatArray, Pxy: FloatArray, Pyy: FloatArray, H: FloatArray | None,
                    nu: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, RepairRecord | None]:
         x1, P1, chol = _posterior_outputs(self._x.shape[0])
@@ -305,14 +313,22 @@ class CompiledEKF(_CompiledSteps, ExtendedKalmanFilter):
                   if isinstance(model, FieldMeasurementModel) and model.m == m else None)
         if inputs is None:
             return super()._measurement_moments(model, t_s, m)
-        M, A, cb, cg, i_bias, n_obs, i_ext, axis, qi, vector, _ = inputs
+        M, A, cb, cg, i_bias, n_obs, i_ext, axis, qi, vector, tab = inputs
         n = self._x.shape[0]
+        nmax = model.igrf.nmax
         y = np.empty(m)
         H = np.empty((m, n))
         Pyy = np.empty((m, m))
         PHt = np.empty((n, m))
-        ekf_measurement_kernel(self._x, self._P, M, _body_from_itrf(A, M), cb, cg, model.igrf.nmax, i_bias,
-                               n_obs, i_ext, axis, qi, vector, y, H, Pyy, PHt)
+        Cm = _body_from_itrf(A, M)
+        if tab is None:
+            ekf_measurement_kernel(self._x, self._P, M, Cm, cb, cg, nmax, i_bias, n_obs, i_ext, axis, qi,
+                                   vector, y, H, Pyy, PHt)
+        else:
+            i_corr, ent_idx, ent_v, cb_rot, i_rot = self._kernel_tables(tab, nmax)
+            ekf_corrected_measurement_kernel(self._x, self._P, M, Cm, cb, cg, nmax, i_bias, n_obs, i_ext,
+                                             axis, qi, vector, i_corr, tab.n_coef, ent_idx, ent_v, cb_rot,
+                                             i_rot, y, H, Pyy, PHt)
         return y, Pyy, PHt, H, "linearised"
 
     def _posterior(self, K: FloatArray, S: FloatArray, Pxy: FloatArray, Pyy: FloatArray, H: FloatArray | None,

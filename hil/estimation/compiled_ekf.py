@@ -5,6 +5,10 @@
   ``C = P Φᵀ``, Cholesky.
 * :func:`ekf_measurement_kernel`: ``h``, ``H`` (analytic field gradient, ring current,
   :func:`ring_current_terms`, :func:`measurement_jacobian`), ``H P̄ Hᵀ`` and ``P̄ Hᵀ``.
+* :func:`ekf_corrected_measurement_kernel`: the same with the field-model corrections and rotation of a
+  :class:`~hil.estimation.field_measurement.CorrectionTables` (:func:`correction_terms`): their unit
+  fields are the columns of H, and their gradient, as in the reference, is the central difference of
+  their sum over ±1 m.
 * :func:`ekf_posterior_kernel`: ``x̂ = x̄ + K ν`` and the Joseph form, symmetrised and factored.
 
 ``lay`` is the process layout tuple of :mod:`hil.estimation.compiled_ukf`.
@@ -18,12 +22,15 @@ import numpy as np
 from numba import njit
 
 from hil.estimation.compiled_common import gain_step, mat_mul, minus_product, ring_basis, symmetrise_factor
+from hil.estimation.compiled_ukf import field_points
 from hil.estimation.orbit_kernels import rk4_stm
 from hil.geomag.igrf import field_gradient_at_point
 from hil.physics.constants import IGRF_REFERENCE_RADIUS_M
 
 __all__ = [
     "add_product",
+    "correction_terms",
+    "ekf_corrected_measurement_kernel",
     "ekf_measurement_kernel",
     "ekf_posterior_kernel",
     "ekf_predict_kernel",
@@ -200,3 +207,128 @@ def ekf_posterior_kernel(x, P, K, S, Pyy, H, nu, x1, P1, L1):  # pragma: no cove
     Pp = np.empty((n, n))
     mat_mul(AP, A, True, Pp)
     return symmetrise_factor(add_product(Pp, KR, K), P1, L1)
+
+
+#: The central-difference step of the corrections' gradient, m (the reference's
+#: :func:`hil.estimation.field_measurement._consider_gradient`).
+CORRECTION_GRADIENT_STEP_M = 1.0
+
+
+@njit(cache=True, inline="always")
+def correction_terms(x, ri, cb, nmax, i_corr, n_corr, ent_idx, ent_v, cb_rot, i_rot, Cm, u, dudr, M,
+                     basis_c):  # pragma: no cover - compiled
+    """The field-model corrections at the ITRF point ``ri`` (m): ``basis_c`` (K, 3) = C B_k, the body-frame
+    field of a unit of each correction (the ``n_corr`` coefficients from state ``i_corr``, then the
+    rotation ψ at ``i_rot`` per µrad when ``i_rot`` ≥ 0); ``u`` += Σ_k c_k C B_k; ``dudr`` += C D M, D the
+    central difference over ±:data:`CORRECTION_GRADIENT_STEP_M` of Σ_k c_k B_k along each ITRF axis.
+    ``ent_idx`` (5, E) = (k, j, i, n, m) and ``ent_v`` (E,) are the tables' sparse unit-coefficient
+    entries, ``cb_rot`` the rotation's synthesis."""
+    npt = 7  # ri, then ri + h e_j and ri − h e_j for j = 0, 1, 2
+    h = CORRECTION_GRADIENT_STEP_M
+    pts = np.empty((3, npt))
+    for p in range(npt):
+        for i in range(3):
+            pts[i, p] = ri[i]
+    for j in range(3):
+        pts[j, 1 + 2 * j] = ri[j] + h
+        pts[j, 2 + 2 * j] = ri[j] - h
+    V = np.empty((nmax + 2, nmax + 2, npt))
+    W = np.empty((nmax + 2, nmax + 2, npt))
+    Bm = np.empty((3, npt))
+    field_points(pts, cb, nmax, V, W, Bm)  # the solid harmonics (Bm, the model's field, is not used)
+    K = basis_c.shape[0]
+    basis = np.zeros((K, 3, npt))
+    for e in range(ent_v.shape[0]):
+        k = ent_idx[0, e]
+        ii = ent_idx[2, e]
+        nn = ent_idx[3, e]
+        mm = ent_idx[4, e]
+        v = ent_v[e]
+        if ent_idx[1, e] == 0:
+            for p in range(npt):
+                basis[k, ii, p] += v * V[nn, mm, p]
+        else:
+            for p in range(npt):
+                basis[k, ii, p] += v * W[nn, mm, p]
+    c = np.empty(K)
+    for k in range(n_corr):
+        c[k] = x[i_corr + k]
+    if i_rot >= 0:
+        c[n_corr] = x[i_rot]
+        for ii in range(3):
+            for nn in range(nmax + 2):
+                for mm in range(nn + 1):
+                    r0 = cb_rot[ii, 0, nn, mm]
+                    r1 = cb_rot[ii, 1, nn, mm]
+                    for p in range(npt):
+                        basis[n_corr, ii, p] += r0 * V[nn, mm, p] + r1 * W[nn, mm, p]
+    for k in range(K):
+        for i in range(3):
+            basis_c[k, i] = Cm[i, 0] * basis[k, 0, 0] + Cm[i, 1] * basis[k, 1, 0] + Cm[i, 2] * basis[k, 2, 0]
+    for i in range(3):
+        s = 0.0
+        for k in range(K):
+            s += c[k] * basis_c[k, i]
+        u[i] += s
+    D = np.empty((3, 3))
+    for j in range(3):
+        for i in range(3):
+            bp = 0.0
+            bm = 0.0
+            for k in range(K):
+                bp += c[k] * basis[k, i, 1 + 2 * j]
+                bm += c[k] * basis[k, i, 2 + 2 * j]
+            D[i, j] = (bp - bm) / (2.0 * h)
+    DM = np.empty((3, 3))
+    mat3_mul(D, M, DM)
+    CDM = np.empty((3, 3))
+    mat3_mul(Cm, DM, CDM)
+    for i in range(3):
+        for j in range(3):
+            dudr[i, j] += CDM[i, j]
+
+
+@njit(cache=True)
+def ekf_corrected_measurement_kernel(x, P, M, Cm, cb, cg, nmax, i_bias, n_bias_obs, i_ext, axis, qi, vector,
+                                     i_corr, n_corr, ent_idx, ent_v, cb_rot, i_rot, y, H, Pyy,
+                                     PHt):  # pragma: no cover - compiled
+    """:func:`ekf_measurement_kernel` with the field-model corrections (:func:`correction_terms`):
+    u = C (B + Σ_k c_k B_k) + b [+ e C E], H gains the columns ∂h/∂c_k (C B_k, projected on u/|u| for
+    |B|) and the corrections' gradient in its position columns, as
+    :meth:`hil.estimation.field_measurement.FieldMeasurementModel.predict_with_jacobian`."""
+    ri = np.empty(3)
+    for i in range(3):
+        ri[i] = M[i, 0] * x[0] + M[i, 1] * x[1] + M[i, 2] * x[2]
+    work = np.empty((2, nmax + 3, nmax + 3))
+    bi = np.empty(3)
+    G = np.empty((3, 3))
+    field_gradient_at_point(ri[0], ri[1], ri[2], cb, cg, nmax, work, bi, G)
+    u = np.empty(3)
+    for i in range(3):
+        u[i] = Cm[i, 0] * bi[0] + Cm[i, 1] * bi[1] + Cm[i, 2] * bi[2]
+        if i < n_bias_obs:
+            u[i] += x[i_bias + i]
+    GM = np.empty((3, 3))
+    mat3_mul(G, M, GM)
+    dudr = np.empty((3, 3))
+    mat3_mul(Cm, GM, dudr)
+    K = n_corr + (1 if i_rot >= 0 else 0)
+    basis_c = np.empty((K, 3))
+    correction_terms(x, ri, cb, nmax, i_corr, n_corr, ent_idx, ent_v, cb_rot, i_rot, Cm, u, dudr, M, basis_c)
+    ec = np.zeros(3)
+    if i_ext >= 0:
+        ring_current_terms(x, ri, M, Cm, i_ext, axis, qi, u, dudr, ec)
+    measurement_jacobian(u, dudr, ec, vector, i_bias, n_bias_obs, i_ext, y, H)
+    norm = math.sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2])
+    uh = np.empty(3)
+    for i in range(3):
+        uh[i] = u[i] / norm
+    for k in range(K):
+        col = i_corr + k if k < n_corr else i_rot
+        if vector:
+            for a in range(3):
+                H[a, col] = basis_c[k, a]
+        else:
+            H[0, col] = basis_c[k, 0] * uh[0] + basis_c[k, 1] * uh[1] + basis_c[k, 2] * uh[2]
+    mat_mul(P, H, True, PHt)
+    mat_mul(H, PHt, False, Pyy)

@@ -91,12 +91,15 @@ class StageArrays:
         t0s[0] = t0
         t1s = t0s + span
         t1s[0] = t1
-        stages = t0s[:, None] + (0.5 * h) * np.arange(K, dtype=np.float64)[None, :]
-        stages[:, -1] = t1s
-        se = self.process.env_cache.lookup(stages.reshape(-1))
-        block = (np.ascontiguousarray(se.m_j2000_to_itrf.reshape(ahead, K, 3, 3)),
-                 np.ascontiguousarray(se.sun_j2000_m.reshape(ahead, K, 3)),
-                 np.ascontiguousarray(se.moon_j2000_m.reshape(ahead, K, 3)))
+        stages = (t0s[:, None] + (0.5 * h) * np.arange(K, dtype=np.float64)[None, :]).reshape(-1)
+        stages[K - 1::K] = t1s
+        # each distinct µs key once (a prediction's end is the next one's start): the geometry depends on
+        # the key alone (EnvironmentCache), so the rows are the same whichever of its times is looked up
+        _, first, inv = np.unique(EnvironmentCache.keys(stages), return_index=True, return_inverse=True)
+        se = self.process.env_cache.lookup(stages[first])
+        block = (np.ascontiguousarray(se.m_j2000_to_itrf[inv].reshape(ahead, K, 3, 3)),
+                 np.ascontiguousarray(se.sun_j2000_m[inv].reshape(ahead, K, 3)),
+                 np.ascontiguousarray(se.moon_j2000_m[inv].reshape(ahead, K, 3)))
         d = self._d
         k0s = EnvironmentCache.keys(t0s).tolist()
         k1s = EnvironmentCache.keys(t1s).tolist()

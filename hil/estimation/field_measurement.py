@@ -411,8 +411,8 @@ class FieldMeasurementModel:
 
     def kernel_inputs(self, t_s: float, gradient: bool) -> tuple[Any, ...] | None:
         """What the compiled filter kernels (:mod:`hil.estimation.compiled`) need at ``t_s``, or None when
-        this model needs the reference code (field-model corrections without compiled tables or with a
-        Jacobian, no attitude bound where one is needed).
+        this model needs the reference code (field-model corrections without compiled tables, no attitude
+        bound where one is needed).
 
         ``(M, A, cb, cg, i_bias, n_bias_obs, i_ext, axis, q, vector, corrections)``: M (3, 3) J2000→ITRF,
         A (3, 3) the attitude body ← J2000 (None without one), the synthesis coefficients ``cb`` and (with
@@ -421,7 +421,7 @@ class FieldMeasurementModel:
         vector, and the :class:`CorrectionTables` (None without corrections).
         """
         tab = self._ctab
-        if self._corrections and (tab is None or gradient):
+        if self._corrections and tab is None:
             return None
         lay = self.layout
         if gradient:

@@ -94,6 +94,7 @@ from hil.estimation.state_layout import StateLayout
 from hil.physics.atmosphere import load_harris_priester_table
 from hil.physics.forces import Environment, ForceModel
 from hil.physics.gravity import derivative_coefficients, recursion_tables
+from hil.physics.integrators import STEP_COUNT_TOLERANCE
 from hil.physics.orbits import rsw_matrix
 from hil.physics.time import Time
 
@@ -116,12 +117,15 @@ _KEY_PER_S = 1e6
 def rk4_substeps(t0_s: float, t1_s: float, step_s: float) -> tuple[int, float]:
     """``(n_sub, h)``: ``ceil(|t₁ − t₀| / step_s)`` equal sub-steps h = (t₁ − t₀)/n_sub; (0, 0.0) if equal.
 
-    The rule of :func:`hil.physics.integrators.rk4_propagate` (with its 1e-12 guard, so 12 s at 6 s is 2).
+    The rule of :func:`hil.physics.integrators.rk4_propagate`: a span within
+    :data:`~hil.physics.integrators.STEP_COUNT_TOLERANCE` of a step of a whole number of steps counts as
+    that number, so 12 s at 6 s is 2 also when the difference of two times since the epoch carries their
+    rounding (about 1e-11 s two days in).
     """
     span = float(t1_s) - float(t0_s)
     if span == 0.0:
         return 0, 0.0
-    n = max(1, math.ceil(abs(span) / step_s - 1e-12))
+    n = max(1, math.ceil(abs(span) / step_s - STEP_COUNT_TOLERANCE))
     return n, span / n
 
 

@@ -24,7 +24,7 @@ an interval that holds a leap second is off by 1 s (none of the shipped arcs cro
 Error (:func:`state_error`): δr = r̂ − r, rss = |δr|; the RSW components (radial, along-track,
 cross-track) in the truth's frame, ``M = rsw_matrix(r, v)``, δr_RSW = M δr; the 3σ bounds
 3 √diag(M P_rr Mᵀ); NEES_pos = δrᵀ P_rr⁻¹ δr (χ²₃ for a consistent filter), NEES over (r, v) with
-the 6×6 block (χ²₆).
+the 6×6 block (χ²₆), by the compiled :func:`hil.estimation.consistency.state_error_terms`.
 """
 
 from __future__ import annotations
@@ -38,6 +38,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from hil.errors import DataError
+from hil.estimation.consistency import N_TERMS, state_error_terms
 from hil.pipeline import ErrorRecord, Sink, StateRecord, TruthRecord
 from hil.truth_csv import is_leap_second, parse_time_unix_ms, read_truth_csv
 
@@ -121,44 +122,19 @@ class TruthTable:
         return r, v, True
 
 
-def _quad(d: FloatArray, P: FloatArray) -> float:
-    """dᵀ P⁻¹ d by a linear solve (P is a filter covariance: symmetric positive definite); NaN if singular."""
-    try:
-        return float(d @ np.linalg.solve(P, d))
-    except np.linalg.LinAlgError:
-        return math.nan
-
-
-def _rsw_rows(r: FloatArray, v: FloatArray) -> FloatArray:
-    """:func:`hil.physics.orbits.rsw_matrix` for one state, in scalar arithmetic (np.cross on (3,) arrays
-    costs ~40 µs; this is the per-sample path)."""
-    x, y, z = float(r[0]), float(r[1]), float(r[2])
-    vx, vy, vz = float(v[0]), float(v[1]), float(v[2])
-    rn = math.sqrt(x * x + y * y + z * z)
-    rx, ry, rz = x / rn, y / rn, z / rn
-    wx, wy, wz = y * vz - z * vy, z * vx - x * vz, x * vy - y * vx
-    wn = math.sqrt(wx * wx + wy * wy + wz * wz)
-    wx, wy, wz = wx / wn, wy / wn, wz / wn
-    sx, sy, sz = wy * rz - wz * ry, wz * rx - wx * rz, wx * ry - wy * rx
-    return np.array([[rx, ry, rz], [sx, sy, sz], [wx, wy, wz]])
-
-
 def state_error(state: StateRecord, r_true_m: FloatArray, v_true_m_s: FloatArray) -> ErrorRecord:
-    """Estimate − truth at one state (module docstring for the equations)."""
-    dr = state.r_j2000_m - r_true_m
-    dv = state.v_j2000_m_s - v_true_m_s
-    M = _rsw_rows(r_true_m, v_true_m_s)
-    rsw_km = (M @ dr) / 1000.0
-    var_rsw = np.einsum("ij,jk,ik->i", M, state.P_rr_m2, M)  # diag(M P_rr Mᵀ)
-    sig3_km = 3.0 * np.sqrt(np.maximum(var_rsw, 0.0)) / 1000.0
-    nees_pos = _quad(dr, state.P_rr_m2)
-    if state.P.shape[0] >= 6:
-        # r, v occupy the first six states of every layout (hil.estimation.state_layout)
-        nees = _quad(np.concatenate([dr, dv]), state.P[:6, :6])
-    else:
-        nees = math.nan
-    return ErrorRecord(state.t_unix_utc_s, state.t_s, math.sqrt(float(dr @ dr)) / 1000.0, rsw_km, sig3_km,
-                       nees_pos, nees, math.sqrt(float(dv @ dv)), state.acquisition,
+    """Estimate − truth at one state (module docstring for the equations), in one call of
+    :func:`hil.estimation.consistency.state_error_terms`."""
+    out = np.empty(N_TERMS)
+    f64 = np.float64
+    state_error_terms(np.asarray(state.r_j2000_m, dtype=f64), np.asarray(state.v_j2000_m_s, dtype=f64),
+                      np.asarray(r_true_m, dtype=f64), np.asarray(v_true_m_s, dtype=f64),
+                      np.asarray(state.P, dtype=f64), out)
+    rsw_km = out[1:4] / 1000.0
+    sig3_km = 3.0 * np.sqrt(np.maximum(out[4:7], 0.0)) / 1000.0
+    rss_km, nees_pos, nees, dv = out[[0, 7, 8, 9]].tolist()
+    return ErrorRecord(state.t_unix_utc_s, state.t_s, rss_km / 1000.0, rsw_km, sig3_km, nees_pos, nees, dv,
+                       state.acquisition,
                        getattr(state, "mode", "acquiring" if state.acquisition else "tracking"))
 
 

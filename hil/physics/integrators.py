@@ -28,7 +28,13 @@ from scipy.integrate import solve_ivp
 
 from hil.errors import EstimationError
 
-__all__ = ["rk4_step", "rk4_propagate", "dop853_propagate"]
+__all__ = ["STEP_COUNT_TOLERANCE", "rk4_step", "rk4_propagate", "dop853_propagate"]
+
+#: A span longer than n steps by less than this fraction of a step is integrated in n steps: 1e-6 of a
+#: 6 s step is 6 µs, far above the rounding of a difference of two times since the epoch (~1e-11 s
+#: at 2 days, where 1e-12 of a step is 6e-12 s and the count would flip with the rounding) and far below
+#: the millisecond time tags.
+STEP_COUNT_TOLERANCE = 1e-6
 
 #: f(t_s, x) → ẋ; x is (n,) or (N, n) and ẋ has the same shape.
 Dynamics = Callable[[float, NDArray[np.float64]], NDArray[np.float64]]
@@ -57,7 +63,8 @@ def rk4_step(f: Dynamics, t_s: float, x: NDArray[np.float64], h_s: float) -> NDA
 
 def rk4_propagate(f: Dynamics, t0_s: float, x0: NDArray[np.float64], t1_s: float,
                   max_step_s: float) -> NDArray[np.float64]:
-    """Propagate from t0_s to t1_s with RK4 in ceil(|t1 − t0| / max_step_s) equal sub-steps.
+    """Propagate from t0_s to t1_s with RK4 in ceil(|t1 − t0| / max_step_s) equal sub-steps (a span within
+    :data:`STEP_COUNT_TOLERANCE` of a step of a whole number of steps takes that number).
 
     Args:
         f, x0: as in :func:`rk4_step` ((n,) or (N, n)).
@@ -74,7 +81,7 @@ def rk4_propagate(f: Dynamics, t0_s: float, x0: NDArray[np.float64], t1_s: float
         raise ValueError(f"max_step_s must be positive and finite, got {max_step_s}")
     x = np.array(x0, dtype=np.float64)
     span = t1_s - t0_s
-    n_steps = math.ceil(abs(span) / max_step_s - 1e-12) if span != 0.0 else 0
+    n_steps = math.ceil(abs(span) / max_step_s - STEP_COUNT_TOLERANCE) if span != 0.0 else 0
     if n_steps == 0:
         return x
     h = span / n_steps
