@@ -277,7 +277,8 @@ def add_corrections_points(Xs, V, W, src, i_corr, ent, cb_rot, i_rot, nmax, B): 
     those of column ``src[p]`` of ``V``, ``W``: the corrections c of each point from state index
     ``i_corr`` with the sparse entries ``ent`` = (k, j, i, n, m, v) of a
     :class:`~hil.estimation.field_measurement.CorrectionTables`, then ψ (state ``i_rot``, −1: none)
-    times the rotation's synthesis ``cb_rot``."""
+    times the rotation's synthesis ``cb_rot``, which runs once per column of ``V``, ``W`` (the same sums
+    in the same order for every point of a column, so the bits are those of a synthesis per point)."""
     ent_k, ent_j, ent_i, ent_n, ent_m, ent_v = ent
     N = Xs.shape[0]
     for e in range(ent_k.shape[0]):  # the unit-coefficient fields, entry by entry (sparse)
@@ -292,19 +293,20 @@ def add_corrections_points(Xs, V, W, src, i_corr, ent, cb_rot, i_rot, nmax, B): 
         else:
             for p in range(N):
                 B[ii, p] += Xs[p, col] * v * W[nn, mm, src[p]]
-    if i_rot >= 0:  # ψ times the rotation's field
-        Rp = np.empty(N)
+    if i_rot >= 0:  # ψ times the rotation's field, synthesised once per distinct position (column)
+        n_u = V.shape[2]
+        Ru = np.empty(n_u)
         for ii in range(3):
-            for p in range(N):
-                Rp[p] = 0.0
+            for k in range(n_u):
+                Ru[k] = 0.0
             for nn in range(nmax + 2):
                 for mm in range(nn + 1):
                     r0 = cb_rot[ii, 0, nn, mm]
                     r1 = cb_rot[ii, 1, nn, mm]
-                    for p in range(N):
-                        Rp[p] += r0 * V[nn, mm, src[p]] + r1 * W[nn, mm, src[p]]
+                    for k in range(n_u):
+                        Ru[k] += r0 * V[nn, mm, k] + r1 * W[nn, mm, k]
             for p in range(N):
-                B[ii, p] += Xs[p, i_rot] * Rp[p]
+                B[ii, p] += Xs[p, i_rot] * Ru[src[p]]
 
 
 @njit(cache=True, inline="always")
