@@ -23,6 +23,7 @@ __all__ = [
     "mat_mul",
     "minus_product",
     "ring_basis",
+    "rsw_rows",
     "symmetrise_factor",
     "symmetrise_into",
     "weighted_mean",
@@ -170,3 +171,17 @@ def ring_basis(rx, ry, rz, ax, ay, az, qi, e):  # pragma: no cover - compiled
     e[0] = -ax + f * (3.0 * cs * hx - ax)
     e[1] = -ay + f * (3.0 * cs * hy - ay)
     e[2] = -az + f * (3.0 * cs * hz - az)
+
+
+@njit(cache=True, inline="always")
+def rsw_rows(rx, ry, rz, vx, vy, vz, M):  # pragma: no cover - compiled
+    """The RSW rows of (r, v) into ``M`` (3, 3): R = r/|r|, W = (r × v)/|r × v|, S = W × R (radial,
+    along-track, cross-track, as :func:`hil.physics.orbits.rsw_matrix`)."""
+    rn = math.sqrt(rx * rx + ry * ry + rz * rz)
+    ux, uy, uz = rx / rn, ry / rn, rz / rn
+    wx, wy, wz = ry * vz - rz * vy, rz * vx - rx * vz, rx * vy - ry * vx
+    wn = math.sqrt(wx * wx + wy * wy + wz * wz)
+    wx, wy, wz = wx / wn, wy / wn, wz / wn
+    M[0, 0], M[0, 1], M[0, 2] = ux, uy, uz
+    M[1, 0], M[1, 1], M[1, 2] = wy * uz - wz * uy, wz * ux - wx * uz, wx * uy - wy * ux
+    M[2, 0], M[2, 1], M[2, 2] = wx, wy, wz

@@ -29,11 +29,13 @@ from hil.physics.constants import IGRF_REFERENCE_RADIUS_M
 
 __all__ = [
     "add_product",
+    "add_rotated",
     "correction_terms",
     "ekf_corrected_measurement_kernel",
     "ekf_measurement_kernel",
     "ekf_posterior_kernel",
     "ekf_predict_kernel",
+    "field_terms",
     "mat3_mul",
     "measurement_jacobian",
     "ring_current_terms",
@@ -46,6 +48,19 @@ def mat3_mul(A, B, out):  # pragma: no cover - compiled
     for i in range(3):
         for j in range(3):
             out[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
+
+
+@njit(cache=True, inline="always")
+def add_rotated(dudr, Cm, X, M, scale):  # pragma: no cover - compiled
+    """``dudr`` += scale · C X M (3, 3): an ITRF gradient ``X`` [nT/m] taken to the body frame (C) and
+    to J2000 positions (M)."""
+    XM = np.empty((3, 3))
+    mat3_mul(X, M, XM)
+    CXM = np.empty((3, 3))
+    mat3_mul(Cm, XM, CXM)
+    for i in range(3):
+        for j in range(3):
+            dudr[i, j] += scale * CXM[i, j]
 
 
 @njit(cache=True, inline="always")
@@ -116,13 +131,7 @@ def ring_current_terms(x, ri, M, Cm, i_ext, axis, qi, u, dudr, ec):  # pragma: n
             g = (3.0 * (ri[i] * axis[j] + (dr if i == j else 0.0) + axis[i] * ri[j]) / rn ** 5
                  - 15.0 * dr * ri[i] * ri[j] / rn ** 7)
             ge[i, j] = k3 * g
-    gm2 = np.empty((3, 3))
-    mat3_mul(ge, M, gm2)
-    cgm = np.empty((3, 3))
-    mat3_mul(Cm, gm2, cgm)
-    for i in range(3):
-        for j in range(3):
-            dudr[i, j] += qe * cgm[i, j]
+    add_rotated(dudr, Cm, ge, M, qe)
 
 
 @njit(cache=True, inline="always")
@@ -158,28 +167,35 @@ def measurement_jacobian(u, dudr, ec, vector, i_bias, n_bias, i_ext, y, H):  # p
         H[0, i_ext] = uh[0] * ec[0] + uh[1] * ec[1] + uh[2] * ec[2]
 
 
-@njit(cache=True)
-def ekf_measurement_kernel(x, P, M, Cm, cb, cg, nmax, i_bias, n_bias_obs, i_ext, axis, qi, vector, y, H, Pyy,
-                           PHt):  # pragma: no cover - compiled
-    """h(x) ``y (m,)``, ``H (m, n)`` (module docstring of field_measurement), ``H P Hᵀ``, ``P Hᵀ``; u contains
-    the first ``n_bias_obs`` biases from ``i_bias``."""
-    ri = np.empty(3)
+@njit(cache=True, inline="always")
+def field_terms(x, M, Cm, cb, cg, nmax, i_bias, n_bias_obs, ri, u, dudr):  # pragma: no cover - compiled
+    """The model field at the state: ``ri`` (3,) = M r (ITRF, m), ``u`` (3,) = C B(ri) + b (body frame, nT;
+    the first ``n_bias_obs`` biases from ``i_bias``) and ``dudr`` (3, 3) = C G M (nT/m), G the analytic
+    field gradient of the synthesis ``cb``, ``cg``."""
     for i in range(3):
         ri[i] = M[i, 0] * x[0] + M[i, 1] * x[1] + M[i, 2] * x[2]
     work = np.empty((2, nmax + 3, nmax + 3))
     bi = np.empty(3)
     G = np.empty((3, 3))
     field_gradient_at_point(ri[0], ri[1], ri[2], cb, cg, nmax, work, bi, G)
-    u = np.empty(3)
     for i in range(3):
         u[i] = Cm[i, 0] * bi[0] + Cm[i, 1] * bi[1] + Cm[i, 2] * bi[2]
         if i < n_bias_obs:
             u[i] += x[i_bias + i]
-    # dudr = C G M
     GM = np.empty((3, 3))
     mat3_mul(G, M, GM)
-    dudr = np.empty((3, 3))
     mat3_mul(Cm, GM, dudr)
+
+
+@njit(cache=True)
+def ekf_measurement_kernel(x, P, M, Cm, cb, cg, nmax, i_bias, n_bias_obs, i_ext, axis, qi, vector, y, H, Pyy,
+                           PHt):  # pragma: no cover - compiled
+    """h(x) ``y (m,)``, ``H (m, n)`` (module docstring of field_measurement), ``H P Hᵀ``, ``P Hᵀ``; u contains
+    the first ``n_bias_obs`` biases from ``i_bias``."""
+    ri = np.empty(3)
+    u = np.empty(3)
+    dudr = np.empty((3, 3))
+    field_terms(x, M, Cm, cb, cg, nmax, i_bias, n_bias_obs, ri, u, dudr)
     ec = np.zeros(3)
     if i_ext >= 0:
         ring_current_terms(x, ri, M, Cm, i_ext, axis, qi, u, dudr, ec)
@@ -279,13 +295,7 @@ def correction_terms(x, ri, cb, nmax, i_corr, n_corr, ent_idx, ent_v, cb_rot, i_
                 bp += c[k] * basis[k, i, 1 + 2 * j]
                 bm += c[k] * basis[k, i, 2 + 2 * j]
             D[i, j] = (bp - bm) / (2.0 * h)
-    DM = np.empty((3, 3))
-    mat3_mul(D, M, DM)
-    CDM = np.empty((3, 3))
-    mat3_mul(Cm, DM, CDM)
-    for i in range(3):
-        for j in range(3):
-            dudr[i, j] += CDM[i, j]
+    add_rotated(dudr, Cm, D, M, 1.0)
 
 
 @njit(cache=True)
@@ -297,21 +307,9 @@ def ekf_corrected_measurement_kernel(x, P, M, Cm, cb, cg, nmax, i_bias, n_bias_o
     |B|) and the corrections' gradient in its position columns, as
     :meth:`hil.estimation.field_measurement.FieldMeasurementModel.predict_with_jacobian`."""
     ri = np.empty(3)
-    for i in range(3):
-        ri[i] = M[i, 0] * x[0] + M[i, 1] * x[1] + M[i, 2] * x[2]
-    work = np.empty((2, nmax + 3, nmax + 3))
-    bi = np.empty(3)
-    G = np.empty((3, 3))
-    field_gradient_at_point(ri[0], ri[1], ri[2], cb, cg, nmax, work, bi, G)
     u = np.empty(3)
-    for i in range(3):
-        u[i] = Cm[i, 0] * bi[0] + Cm[i, 1] * bi[1] + Cm[i, 2] * bi[2]
-        if i < n_bias_obs:
-            u[i] += x[i_bias + i]
-    GM = np.empty((3, 3))
-    mat3_mul(G, M, GM)
     dudr = np.empty((3, 3))
-    mat3_mul(Cm, GM, dudr)
+    field_terms(x, M, Cm, cb, cg, nmax, i_bias, n_bias_obs, ri, u, dudr)
     K = n_corr + (1 if i_rot >= 0 else 0)
     basis_c = np.empty((K, 3))
     correction_terms(x, ri, cb, nmax, i_corr, n_corr, ent_idx, ent_v, cb_rot, i_rot, Cm, u, dudr, M, basis_c)

@@ -36,6 +36,7 @@ from hil.estimation.compiled_common import (
     mat_mul,
     minus_product,
     ring_basis,
+    rsw_rows,
     symmetrise_factor,
     weighted_mean,
     weighted_outer,
@@ -74,17 +75,8 @@ def rsw_noise_sqrt(x, sq_base, rsw_var, sq):  # pragma: no cover - compiled
     """Cholesky factor ``sq`` (q, q) of Q with its acceleration block ``Mᵀ diag(rsw_var) M`` (J2000),
     M the RSW matrix of x's r, v (rows R, S, W); the other blocks are the diagonal ``sq_base``.
     False if that block is singular (an axis with σ = 0: the reference's eigen-decomposition decides)."""
-    rx, ry, rz = x[0], x[1], x[2]
-    vx, vy, vz = x[3], x[4], x[5]
-    rn = math.sqrt(rx * rx + ry * ry + rz * rz)
-    ux, uy, uz = rx / rn, ry / rn, rz / rn
-    wx, wy, wz = ry * vz - rz * vy, rz * vx - rx * vz, rx * vy - ry * vx
-    wn = math.sqrt(wx * wx + wy * wy + wz * wz)
-    wx, wy, wz = wx / wn, wy / wn, wz / wn
     M = np.empty((3, 3))
-    M[0, 0], M[0, 1], M[0, 2] = ux, uy, uz
-    M[1, 0], M[1, 1], M[1, 2] = wy * uz - wz * uy, wz * ux - wx * uz, wx * uy - wy * ux
-    M[2, 0], M[2, 1], M[2, 2] = wx, wy, wz
+    rsw_rows(x[0], x[1], x[2], x[3], x[4], x[5], M)
     Qa = np.empty((3, 3))
     for i in range(3):
         for j in range(3):

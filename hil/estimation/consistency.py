@@ -21,6 +21,8 @@ import math
 import numpy as np
 from numba import njit
 
+from hil.estimation.compiled_common import rsw_rows
+
 __all__ = ["N_TERMS", "quadratic_form_solve", "state_error_terms"]
 
 #: Length of :func:`state_error_terms`' output.
@@ -78,16 +80,8 @@ def state_error_terms(r_hat, v_hat, r, v, P, out):  # pragma: no cover - compile
     for i in range(3):
         dr[i] = r_hat[i] - r[i]
         dr[3 + i] = v_hat[i] - v[i]
-    x, y, z = r[0], r[1], r[2]
-    rn = math.sqrt(x * x + y * y + z * z)
-    rx, ry, rz = x / rn, y / rn, z / rn
-    wx, wy, wz = y * v[2] - z * v[1], z * v[0] - x * v[2], x * v[1] - y * v[0]
-    wn = math.sqrt(wx * wx + wy * wy + wz * wz)
-    wx, wy, wz = wx / wn, wy / wn, wz / wn
     M = np.empty((3, 3))
-    M[0, 0], M[0, 1], M[0, 2] = rx, ry, rz
-    M[1, 0], M[1, 1], M[1, 2] = wy * rz - wz * ry, wz * rx - wx * rz, wx * ry - wy * rx
-    M[2, 0], M[2, 1], M[2, 2] = wx, wy, wz
+    rsw_rows(r[0], r[1], r[2], v[0], v[1], v[2], M)
     out[0] = math.sqrt(dr[0] * dr[0] + dr[1] * dr[1] + dr[2] * dr[2])
     for i in range(3):
         out[1 + i] = M[i, 0] * dr[0] + M[i, 1] * dr[1] + M[i, 2] * dr[2]
