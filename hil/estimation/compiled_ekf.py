@@ -22,7 +22,8 @@ import numpy as np
 from numba import njit
 
 from hil.estimation.compiled_common import gain_step, mat_mul, minus_product, ring_basis, symmetrise_factor
-from hil.estimation.compiled_ukf import field_points
+from hil.estimation.compiled_ukf import solid_harmonics
+from hil.estimation.field_measurement import CORRECTION_GRADIENT_STEP_M
 from hil.estimation.orbit_kernels import rk4_stm
 from hil.geomag.igrf import field_gradient_at_point
 from hil.physics.constants import IGRF_REFERENCE_RADIUS_M
@@ -225,13 +226,9 @@ def ekf_posterior_kernel(x, P, K, S, Pyy, H, nu, x1, P1, L1):  # pragma: no cove
     return symmetrise_factor(add_product(Pp, KR, K), P1, L1)
 
 
-#: The central-difference step of the corrections' gradient, m (the reference's
-#: :func:`hil.estimation.field_measurement._consider_gradient`).
-CORRECTION_GRADIENT_STEP_M = 1.0
-
 
 @njit(cache=True, inline="always")
-def correction_terms(x, ri, cb, nmax, i_corr, n_corr, ent_idx, ent_v, cb_rot, i_rot, Cm, u, dudr, M,
+def correction_terms(x, ri, nmax, i_corr, n_corr, ent_idx, ent_v, cb_rot, i_rot, Cm, u, dudr, M,
                      basis_c):  # pragma: no cover - compiled
     """The field-model corrections at the ITRF point ``ri`` (m): ``basis_c`` (K, 3) = C B_k, the body-frame
     field of a unit of each correction (the ``n_corr`` coefficients from state ``i_corr``, then the
@@ -250,8 +247,7 @@ def correction_terms(x, ri, cb, nmax, i_corr, n_corr, ent_idx, ent_v, cb_rot, i_
         pts[j, 2 + 2 * j] = ri[j] - h
     V = np.empty((nmax + 2, nmax + 2, npt))
     W = np.empty((nmax + 2, nmax + 2, npt))
-    Bm = np.empty((3, npt))
-    field_points(pts, cb, nmax, V, W, Bm)  # the solid harmonics (Bm, the model's field, is not used)
+    solid_harmonics(pts, nmax, V, W)
     K = basis_c.shape[0]
     basis = np.zeros((K, 3, npt))
     for e in range(ent_v.shape[0]):
@@ -312,7 +308,7 @@ def ekf_corrected_measurement_kernel(x, P, M, Cm, cb, cg, nmax, i_bias, n_bias_o
     field_terms(x, M, Cm, cb, cg, nmax, i_bias, n_bias_obs, ri, u, dudr)
     K = n_corr + (1 if i_rot >= 0 else 0)
     basis_c = np.empty((K, 3))
-    correction_terms(x, ri, cb, nmax, i_corr, n_corr, ent_idx, ent_v, cb_rot, i_rot, Cm, u, dudr, M, basis_c)
+    correction_terms(x, ri, nmax, i_corr, n_corr, ent_idx, ent_v, cb_rot, i_rot, Cm, u, dudr, M, basis_c)
     ec = np.zeros(3)
     if i_ext >= 0:
         ring_current_terms(x, ri, M, Cm, i_ext, axis, qi, u, dudr, ec)

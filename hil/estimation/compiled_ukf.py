@@ -55,6 +55,7 @@ __all__ = [
     "draw_points",
     "field_points",
     "rsw_noise_sqrt",
+    "solid_harmonics",
     "ukf_posterior_kernel",
     "ukf_predict_kernel",
     "ukf_scalar_update_kernel",
@@ -215,11 +216,11 @@ def ukf_predict_kernel(x, chol, sq_in, use_rsw, rsw_var, gamma, wm0, wc0, w, lay
     return STATUS_OK if symmetrise_factor(Pr, P1, L1) else STATUS_NOT_PD
 
 
-@njit(cache=True)
-def field_points(ri, cb, nmax, V, W, B):  # pragma: no cover - compiled
-    """B (3, N) nT, ITRF, of the IGRF synthesis ``cb`` at N ITRF points ``ri`` (3, N) m: the solid
-    harmonics and contraction of :func:`hil.geomag.igrf.field_at_point` (same operations, same order),
-    the points innermost.  Scratch ``V``, ``W`` (≥ nmax+2, ≥ nmax+2, N)."""
+@njit(cache=True, inline="always")
+def solid_harmonics(ri, nmax, V, W):  # pragma: no cover - compiled
+    """The solid harmonics ``V``, ``W`` (≥ nmax+2, ≥ nmax+2, N) of degrees 0 … nmax+1 at N ITRF points
+    ``ri`` (3, N) m: the recursion of :func:`hil.geomag.igrf.field_at_point` (same operations, same
+    order), the points innermost."""
     N = ri.shape[1]
     ndeg = nmax + 1
     X = np.empty(N)
@@ -252,6 +253,16 @@ def field_points(ri, cb, nmax, V, W, B):  # pragma: no cover - compiled
                 k2 = (n + m - 1.0) * inv_r2[p] / (n - m)
                 V[n, m, p] = k1 * V[n - 1, m, p] - k2 * V[n - 2, m, p]
                 W[n, m, p] = k1 * W[n - 1, m, p] - k2 * W[n - 2, m, p]
+
+
+@njit(cache=True)
+def field_points(ri, cb, nmax, V, W, B):  # pragma: no cover - compiled
+    """B (3, N) nT, ITRF, of the IGRF synthesis ``cb`` at N ITRF points ``ri`` (3, N) m: the solid
+    harmonics (:func:`solid_harmonics`) and the contraction of :func:`hil.geomag.igrf.field_at_point`
+    (same operations, same order), the points innermost.  Scratch ``V``, ``W`` (≥ nmax+2, ≥ nmax+2, N)."""
+    N = ri.shape[1]
+    ndeg = nmax + 1
+    solid_harmonics(ri, nmax, V, W)
     for i in range(3):
         for p in range(N):
             B[i, p] = 0.0

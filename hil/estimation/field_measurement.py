@@ -529,8 +529,13 @@ class FieldMeasurementModel:
         return np.array([norm]), H
 
 
+#: The step of the central differences of the corrections' gradient, m (:func:`_consider_gradient`; the
+#: compiled EKF's :func:`hil.estimation.compiled_ekf.correction_terms` takes the same).
+CORRECTION_GRADIENT_STEP_M = 1.0
+
+
 def _consider_gradient(r_itrf: FloatArray, c: FloatArray, basis: Callable[[FloatArray], FloatArray],
-                       step_m: float = 1.0) -> FloatArray:
+                       step_m: float = CORRECTION_GRADIENT_STEP_M) -> FloatArray:
     """∂(Σ c_k B_k)/∂r_ITRF (3, 3), nT/m, by central differences of ``basis`` (the model's
     :meth:`FieldMeasurementModel.correction_basis_itrf_nT`) over ±1 m.
 

@@ -132,8 +132,8 @@ def state_error(state: StateRecord, r_true_m: FloatArray, v_true_m_s: FloatArray
                       np.asarray(state.P, dtype=f64), out)
     rsw_km = out[1:4] / 1000.0
     sig3_km = 3.0 * np.sqrt(np.maximum(out[4:7], 0.0)) / 1000.0
-    rss_km, nees_pos, nees, dv = out[[0, 7, 8, 9]].tolist()
-    return ErrorRecord(state.t_unix_utc_s, state.t_s, rss_km / 1000.0, rsw_km, sig3_km, nees_pos, nees, dv,
+    rss_m, nees_pos, nees, dv_m_s = out[[0, 7, 8, 9]].tolist()
+    return ErrorRecord(state.t_unix_utc_s, state.t_s, rss_m / 1000.0, rsw_km, sig3_km, nees_pos, nees, dv_m_s,
                        state.acquisition,
                        getattr(state, "mode", "acquiring" if state.acquisition else "tracking"))
 
