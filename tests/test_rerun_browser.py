@@ -108,3 +108,40 @@ def test_web_viewer_opens_on_the_whole_arc(tmp_path: Path) -> None:
     right = img[int(0.05 * h):, int(0.6 * w):]
     assert _near(right, (44, 160, 44)).sum() > 2000, "no truth (green) in the 3D / ground-track views"
     assert _near(right, (31, 119, 180)).sum() > 500, "no estimate (blue) in the 3D / ground-track views"
+
+
+def test_viewer_server_moves_off_a_port_another_process_holds(tmp_path: Path,
+                                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    """A web port taken between the choice and the bind makes the server exit; it is started again on
+    fresh ports instead of failing the screenshot."""
+    import socket
+
+    import rerun as rr
+
+    shooter = _shooter()
+    rrd = tmp_path / "tiny.rrd"
+    rec = rr.RecordingStream("hil-port-test")
+    rec.save(str(rrd))
+    rec.log("x", rr.Scalars(1.0))
+    rec.flush()
+    rec.disconnect()
+    with socket.socket() as held:
+        held.bind(("127.0.0.1", 0))
+        held.listen()
+        taken = int(held.getsockname()[1])
+        real = shooter._free_ports
+        calls: list[list[int]] = []
+
+        def ports(n: int) -> list[int]:
+            got = [taken, real(1)[0]] if not calls else real(n)
+            calls.append(got)
+            return got
+
+        monkeypatch.setattr(shooter, "_free_ports", ports)
+        server, web, grpc = shooter._start_server(rrd, tmp_path / "serve.log")
+        try:
+            assert len(calls) == 2 and web != taken and web != grpc
+            assert server.poll() is None
+        finally:
+            shooter._stop(server)
+    assert server.poll() is not None
