@@ -519,6 +519,11 @@ class SampleAssembler:
         self._open_ts = 0.0
         self._last_t_ms: int | None = None
 
+    @property
+    def sample_open(self) -> bool:
+        """True while some but not all frames of a sample have come."""
+        return self._open
+
     # -- helpers -----------------------------------------------------------------------------
     def _reject(self, reason: RejectReason, detail: str, ts: float, arbitration_id: int | None = None,
                 counter: int | None = None, t_unix_utc_s: float | None = None,

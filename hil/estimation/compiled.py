@@ -157,6 +157,23 @@ class _CompiledSteps(GatedFilter):
             return None
         return self._predict_compiled(cp, self._t, float(t1_s))
 
+    def prefetch(self, t1_s: float) -> bool:
+        """Fill the time-keyed caches that the step to ``t1_s`` (s: a prediction from the present state,
+        then an update) reads, ahead of it: the stage geometry (:meth:`StageArrays.prefetch`) and the
+        field model's preparation (:meth:`FieldMeasurementModel.prefetch`).  Their values depend on the
+        time alone, so the step gives the same bits whether or not this ran first.  True when it did
+        work; for a service's idle moments (:mod:`hil.serve`)."""
+        t1 = float(t1_s)
+        if not t1 > self._t:
+            return False
+        did = False
+        cp = self._cp
+        if cp is not None:
+            did = cp.stages.prefetch(self._t, t1)
+        if isinstance(self.measurement, FieldMeasurementModel):
+            did = self.measurement.prefetch(t1) or did
+        return did
+
     @abc.abstractmethod
     def _predict_compiled(self, cp: CompiledProcess, t0: float, t1: float) -> PredictRecord | None:
         """The prediction ``t0 → t1`` (s) by the kernels (the filter's class implements it)."""

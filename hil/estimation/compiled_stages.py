@@ -80,6 +80,20 @@ class StageArrays:
             hit = self._d[key]
         return nsub, h, hit[0], hit[1]
 
+    def prefetch(self, t0_s: float, t1_s: float) -> bool:
+        """Fill the block that holds the prediction ``t₀ → t₁`` (s) now, if no fill holds it yet: what
+        :meth:`get_block` would do on its miss, ahead of it (the same fill, so the same values).  True
+        when it filled."""
+        span = float(t1_s) - float(t0_s)
+        if span != self._span:
+            self._span = span
+            self._sub = rk4_substeps(t0_s, t1_s, self.process.step_s)
+        nsub, h = self._sub
+        if (EnvironmentCache.key(t0_s), EnvironmentCache.key(t1_s), nsub) in self._d:
+            return False
+        self._fill(t0_s, t1_s, nsub, h)
+        return True
+
     def _fill(self, t0: float, t1: float, nsub: int, h: float) -> None:
         span = t1 - t0
         K = 2 * nsub + 1

@@ -235,6 +235,23 @@ class _SamplePrep:
         assert cb is not None
         return e.M, cb, e.cg
 
+    def prefetch(self, t_s: float, model: FieldMeasurementModel) -> bool:
+        """What :meth:`entry` does on a miss at ``t_s`` (the cadence noted, the coefficients interpolated
+        ahead), before it is asked for; the entry itself stays among those ahead.  True when it
+        interpolated.  A time outside the model's span is left to :meth:`entry` to report."""
+        key = EnvironmentCache.key(t_s)
+        if key in self.done or key in self.ahead:
+            return False
+        t = float(t_s)
+        if self.last_t is not None and t != self.last_t:
+            self.period = t - self.last_t
+        self.last_t = t
+        try:
+            self._interpolate_ahead(t, model)
+        except DataError:
+            return False
+        return True
+
     def _interpolate_ahead(self, t: float, model: FieldMeasurementModel) -> None:
         """(M, g, h) at ``t`` and, with a known cadence, at ``t + j·Δt`` for j < ``_PREP_AHEAD``."""
         igrf = model.igrf
@@ -376,6 +393,11 @@ class FieldMeasurementModel:
         M, cb, cg = self._prep.entry(t_s, self, gradient=True)
         assert cg is not None
         return M, cb, cg
+
+    def prefetch(self, t_s: float) -> bool:
+        """Prepare the sample time ``t_s`` (s) ahead of its update (:meth:`_SamplePrep.prefetch`); True
+        when that did work."""
+        return self._prep.prefetch(t_s, self)
 
     def prepared_field(self, t_s: float) -> tuple[FloatArray, FloatArray]:
         """``(M (3, 3), cb)`` at ``t_s``: what :meth:`predict` needs (no gradient coefficients)."""

@@ -202,9 +202,9 @@ class McapSink(Sink):
         finally:
             self._seq = seq
 
-    def _flush_writer(self) -> None:
+    def _flush_writer(self, wait: bool = True) -> None:
         try:
-            self._w.flush()
+            self._w.flush(wait)
         except OSError as exc:
             raise TransportError(f"MCAP flush of {self.path} failed: {exc}") from None
 
@@ -213,13 +213,22 @@ class McapSink(Sink):
         self._since_flush = 0
         self._t_flush = time.monotonic()
 
-    def flush(self) -> None:
-        """Close the current chunk and flush the file: everything so far survives a SIGKILL."""
+    def flush(self, wait: bool = True) -> None:
+        """Close the current chunk and flush the file: everything so far survives a SIGKILL.
+
+        ``wait=False`` (a ``background`` sink): the chunk is compressed and written on the writer's
+        thread, and this returns before (:meth:`ChunkedMcapWriter.flush`)."""
         if self._closed:
             return
         self._release()
-        self._flush_writer()
+        self._flush_writer(wait)
         self._flushed()
+
+    def release(self) -> None:
+        """Build the queued Foxglove positions and write the messages held behind them now (an idle
+        moment's work that the next flush would otherwise do); the file is the same."""
+        if not self._closed:
+            self._release()
 
     def close(self) -> None:
         """Write the summary and footer (``finish``) and close the file.  Idempotent."""

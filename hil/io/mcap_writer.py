@@ -10,7 +10,8 @@ no data-section CRC) and ``zstd_level=3`` the file is the one ``mcap.writer.Writ
 same calls (``tests/test_mcap_writer.py`` compares the bytes).
 
 ``background=True`` compresses and writes closed chunks on one worker thread, in order; :meth:`flush`
-and :meth:`finish` wait for it, so what they promise holds as before.  It pays only where a core is free
+and :meth:`finish` wait for it, so what they promise holds as before (``flush(wait=False)`` hands the
+stream's flush to the worker too and returns).  It pays only where a core is free
 for the worker (:class:`hil.io.mcap_sink.McapSink` leaves it off).
 """
 
@@ -224,11 +225,20 @@ class ChunkedMcapWriter:
         while self._pending:
             self._pending.popleft().result()
 
-    def flush(self) -> None:
-        """Close the open chunk, wait for the chunks to be written and flush the stream."""
+    def flush(self, wait: bool = True) -> None:
+        """Close the open chunk, wait for the chunks to be written and flush the stream.
+
+        ``wait=False`` with ``background``: the worker flushes the stream after the chunk, and this
+        returns at once (the chunk is in the file a compression later; until then a kill loses it, and
+        the file ends at the chunk before, as a kill during a waiting flush leaves it)."""
         self._close_chunk()
-        self._drain()
-        self._stream.flush()
+        if wait or self._pool is None:
+            self._drain()
+            self._stream.flush()
+            return
+        while len(self._pending) >= _MAX_PENDING:
+            self._pending.popleft().result()
+        self._pending.append(self._pool.submit(self._stream.flush))
 
     # ----------------------------------------------------------------- summary
     def finish(self) -> None:

@@ -329,6 +329,8 @@ class ZenohSink(Sink):
         self.n_dropped: dict[str, int] = dict.fromkeys(KINDS, 0)
         self._background_max = int(background_max) if background_max > 0 else BACKGROUND_MAX
         self._queue: queue.SimpleQueue[tuple[str, Any, int] | None] | None = None
+        self._n_queued = 0  # records given to the background publisher, and those it has put
+        self._n_taken = 0
         self._thread: threading.Thread | None = None
         self._latest: dict[str, bytes] = {}
         self._latest_keys = {k: zenoh.KeyExpr(latest_key(self.spacecraft, k)) for k in KINDS}
@@ -378,7 +380,13 @@ class ZenohSink(Sink):
         elif q.qsize() >= self._background_max:
             self.n_dropped[kind] += 1
         else:
+            self._n_queued += 1
             q.put((kind, record, seq))
+
+    @property
+    def idle(self) -> bool:
+        """True when every record given to a ``background`` publisher has been put (always without one)."""
+        return self._n_taken == self._n_queued
 
     def _publisher(self) -> None:
         """The publisher thread (``background``): puts what comes, in order, until the end marker."""
@@ -386,6 +394,7 @@ class ZenohSink(Sink):
         assert q is not None
         while (item := q.get()) is not None:
             self._put(*item)
+            self._n_taken += 1
 
     def _put(self, kind: str, record: Any, seq: int) -> None:
         try:

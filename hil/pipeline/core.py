@@ -133,6 +133,7 @@ class Pipeline:
         self._pending_t_mono: int | None = None
         self._ft_cache: dict[float, float] = {}
         self._ft_last: float | None = None
+        self._ft_prev: float | None = None
         self.last_state: StateRecord | None = None
         self._closed = False
         self._wall0 = time.monotonic()
@@ -248,14 +249,42 @@ class Pipeline:
         cache = self._ft_cache
         hit = cache.get(t)
         last, self._ft_last = self._ft_last, t
+        self._ft_prev = last
         if hit is not None:
             return hit
+        return self._convert_ahead(t, last)
+
+    def _convert_ahead(self, t: float, last: float | None) -> float:
+        """:meth:`filter_time`'s miss: the tags of the cadence from ``t`` converted into the cache."""
         tags = cadence_tags(t, last, _FILTER_TIME_AHEAD)
         ft = np.asarray(self.timescale.from_unix_utc(np.array(tags)).seconds_since(self.epoch),
                         dtype=np.float64).tolist()
+        cache = self._ft_cache
         cache.clear()
         cache.update(zip(tags, ft, strict=True))
         return float(ft[0])
+
+    def prefetch(self) -> bool:
+        """Prepare the filter for the sample expected next, the last time tag plus the last tag interval
+        (the scenario's after the first sample): the time conversion of :meth:`filter_time` and the caches
+        the filter's step reads that depend on time alone
+        (``filter.prefetch``, :meth:`hil.estimation.compiled.CompiledUKF.prefetch`), filled now rather
+        than when the sample comes.  The records are the same bits with or without it; a service calls it
+        when nothing waits to be processed (:mod:`hil.serve`).  True when it did work."""
+        pf = getattr(self.filter, "prefetch", None)
+        if pf is None or self._ft_last is None:
+            return False
+        prev = self._ft_prev  # after the first sample, the scenario's interval is the guess
+        if prev is None:
+            prev = self._ft_last - round(float(self.scenario.sample_interval_s) * 1000.0) / 1000.0
+        tags = cadence_tags(self._ft_last, prev, 2)
+        if len(tags) != 2:
+            return False
+        t_next = self._ft_cache.get(tags[1])
+        converted = t_next is None
+        if t_next is None:  # the conversion filter_time would make on that tag's miss, made now
+            t_next = self._convert_ahead(tags[1], self._ft_last)
+        return bool(pf(t_next)) or converted
 
     def step(self, sample: MagSample, *, t_rx: float | None = None,
              t_mono_ns: int | None = None) -> StateRecord | RejectRecord:

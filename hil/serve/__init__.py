@@ -40,6 +40,15 @@ Defaults (decided here, documented in the README):
 * bus: socketcan ``vcan0`` when it is up, else udp_multicast on python-can's default group
   (:func:`hil.io.can_source.can_bus_config`; a ``--can-config`` INI file can set e.g. ``port``).
 
+Idle moments: whenever the loop has processed every frame that came (the receive queue is empty), it
+first lets the zenoh publisher thread put the states just recorded, then takes a checkpoint left due at
+the last sample boundary, fills the filter's time-keyed caches for the sample expected next
+(:meth:`Pipeline.prefetch`: the time conversion, the RK4 stage geometry of the next ~100 predictions,
+the field model's coefficients; the same bits as when filled on demand, tests/test_prefetch.py) and
+writes the MCAP records held behind queued Foxglove positions.  So the work that comes in blocks
+costs no sample that has come its latency; a bus that keeps the queue full leaves no idle moment,
+and then that work is done where it falls due, as ``hil estimate`` does it.
+
 Health: the pipeline's ``/health`` record every 500 samples, plus one (event ``interval``) every
 :data:`HEALTH_INTERVAL_S` of wall time while frames arrive, so a zenoh watcher sees fresh counters at
 any cadence.  Its counters include the receive queue (:class:`~hil.io.can_source.CanSource`):
@@ -73,7 +82,8 @@ The MCAP is flushed only at *checkpoints*, and every checkpoint first writes the
 :meth:`~hil.pipeline.Pipeline.snapshot` as a message on ``/estimate/snapshot`` (schema
 :data:`SNAPSHOT_SCHEMA`) and then closes the chunk.  A checkpoint is taken right after a sample's
 state was recorded (so between two samples, the point where :meth:`Pipeline.restore` continues
-bit-identically) once ``--snapshot-every`` samples (default :data:`DEFAULT_SNAPSHOT_EVERY`) or
+bit-identically; after the first sample, at the next idle moment, or at the next sample boundary
+when none came) once ``--snapshot-every`` samples (default :data:`DEFAULT_SNAPSHOT_EVERY`) or
 :data:`FLUSH_INTERVAL_S` of wall time have passed since the last one, and right after the first
 sample; besides, at the start (before the ready line, so a kill at any later moment leaves a file
 ``--resume`` continues: one killed before its first sample starts over from the scenario's initial
@@ -85,7 +95,10 @@ So a SIGKILL leaves a file whose readable part (its completed chunks,
 :func:`hil.io.mcap_sink.read_mcap`) ends with a snapshot taken after the last sample it
 holds: the old file and the resumed run's new file together hold every record once.  (Only a chunk
 the mcap writer closes on its own, above 32 MiB, or a checkpoint while the bus carries nothing but
-bad frames can break this; the resumed run then repeats a few records, never a filter step.)
+bad frames can break this; the resumed run then repeats a few records, never a filter step.)  A
+checkpoint while samples flow hands its chunk to the MCAP writer's thread, which compresses and writes
+it a few ms later (:meth:`hil.io.mcap_sink.McapSink.flush` with ``wait=False``); a kill within those ms
+leaves the file ending at the checkpoint before, which is as good a place to resume from.
 
 ``hil serve --resume RUN.mcap`` reads the last snapshot of RUN.mcap (finished or torn), restores the
 pipeline from it and writes a new MCAP.  The front end can then replay the recording again from

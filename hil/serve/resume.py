@@ -144,8 +144,10 @@ class SnapshotRecorder:
         """Messages written to the MCAP since the last checkpoint."""
         return int(sum(self.mcap.counts.values())) - self.n_messages_at_last
 
-    def checkpoint(self, pipe: Any, reason: str) -> None:
-        """Write ``pipe.snapshot()`` on ``/estimate/snapshot`` and flush the MCAP (close the chunk)."""
+    def checkpoint(self, pipe: Any, reason: str, wait: bool = True) -> None:
+        """Write ``pipe.snapshot()`` on ``/estimate/snapshot`` and flush the MCAP (close the chunk);
+        ``wait=False``: the chunk is compressed and written on the MCAP writer's thread
+        (:meth:`~hil.io.mcap_sink.McapSink.flush`)."""
         from hil.io.schemas import time_ns, timestamp
 
         snap = pipe.snapshot()
@@ -164,7 +166,7 @@ class SnapshotRecorder:
         else:
             self.mcap.write(SNAPSHOT_TOPIC, time_ns(t_f), msg)
             self.n_written += 1
-        self.mcap.flush()
+        self.mcap.flush(wait)
         self.t_last = time.monotonic()
         self.n_messages_at_last = int(sum(self.mcap.counts.values()))
 

@@ -36,6 +36,11 @@ HOUSEKEEPING_S = 0.1
 #: A ``/health`` record (event ``interval``) at least this often [s] while frames arrive, besides the
 #: pipeline's own every 500 samples (which at a 12 s cadence would be 100 min apart).
 HEALTH_INTERVAL_S = 5.0
+#: Before its idle work the loop waits for the zenoh publisher to put the states, polling every
+#: IDLE_PUBLISH_POLL_S [s] at most IDLE_PUBLISH_WAIT_POLLS times (the thread needs the GIL for a put,
+#: which the loop holds while it works).
+IDLE_PUBLISH_POLL_S = 2e-4
+IDLE_PUBLISH_WAIT_POLLS = 50
 #: The chunk size of the service's MCAP [bytes]: large, so chunks close at checkpoints, not by size.
 MCAP_CHUNK_BYTES = 32 << 20
 #: The codec assembler's incomplete-sample time-out on the receive clock [s] (the pipeline's default).
@@ -236,6 +241,7 @@ class Service:
         self.n_rx = 0
         self._since_checkpoint = 0
         self._first_state_checkpointed = False
+        self._checkpoint_due = False  # a checkpoint fell due at a sample boundary: taken when idle
         self._t_last_frame = 0.0
         self._stopping = False
         self._warm_s = 0.0
@@ -314,7 +320,7 @@ class Service:
                            "command": "hil serve", "scenario_path": str(o.scenario_path.resolve()),
                            "resumed_from": "" if o.resume is None else str(o.resume.resolve())},
             mcap_options={"chunk_size": MCAP_CHUNK_BYTES, "flush_every_messages": 1 << 62,
-                          "flush_interval_s": math.inf},
+                          "flush_interval_s": math.inf, "background": True},
             rrd_path=o.rrd_path, rerun_connect=o.rerun_connect, recording_id=self.recording_id,
             truth=o.truth_path, after=[self._status_sink()])
 
@@ -380,17 +386,49 @@ class Service:
         self._after_records(out)
 
     def _checkpoint(self, reason: str) -> None:
-        if self.recorder is not None:
-            self.recorder.checkpoint(self.pipe, reason)
+        if self.recorder is not None:  # samples flowing: the chunk is compressed on the writer's thread
+            self.recorder.checkpoint(self.pipe, reason, wait=reason not in ("samples", "interval"))
         self._since_checkpoint = 0
+        self._checkpoint_due = False
 
     def _after_records(self, out: list[Any]) -> None:
-        """After a frame that completed samples (``out``: their records): a checkpoint when due."""
+        """After a frame that completed samples (``out``: their records): a checkpoint when due.
+
+        The first one is taken here; a later one is left to the loop's next idle moment (after the
+        states have been published, :meth:`_idle_work`), unless one was already left so at an earlier
+        sample boundary: then it is taken here."""
         if out and self.recorder is not None and self._since_checkpoint > 0:
-            if not self._first_state_checkpointed or self._since_checkpoint >= self.opts.snapshot_every or \
-                    time.monotonic() - self.recorder.t_last >= FLUSH_INTERVAL_S:
+            if self._checkpoint_due:
+                self._checkpoint("samples")
+            elif not self._first_state_checkpointed:
                 self._first_state_checkpointed = True
                 self._checkpoint("samples")
+            elif self._since_checkpoint >= self.opts.snapshot_every or \
+                    time.monotonic() - self.recorder.t_last >= FLUSH_INTERVAL_S:
+                self._checkpoint_due = True
+
+    async def _idle_work(self) -> None:
+        """Nothing waits to be processed: first let the zenoh publisher put the states, then (each
+        while still nothing waits) the checkpoint left due at the last sample boundary, the next
+        sample's preparation (:meth:`~hil.pipeline.Pipeline.prefetch`) and the MCAP's held records
+        (:meth:`~hil.io.mcap_sink.McapSink.release`).  This work costs the latency of no sample that
+        has come."""
+        src = self.source
+        assert src is not None
+        z = self.zenoh_sink
+        for _ in range(IDLE_PUBLISH_WAIT_POLLS):  # the publisher thread takes the GIL while the loop waits
+            if z is None or z.idle or src.backlog:
+                break
+            await asyncio.sleep(IDLE_PUBLISH_POLL_S)
+        if src.backlog:
+            return
+        if self._checkpoint_due and not self.pipe.assembler.sample_open:
+            self._checkpoint("samples")
+        if src.backlog:
+            return
+        self.pipe.prefetch()
+        if self.mcap is not None and not src.backlog:
+            self.mcap.release()
 
     def _feed_many(self, frames: list[Any]) -> None:
         """Frames taken from the receive queue together: as :meth:`_feed` one by one, or (at least
@@ -437,6 +475,8 @@ class Service:
                     gate = None
             if k < len(frames):
                 self._feed_many(frames[k:])
+            if not src.backlog:
+                await self._idle_work()
 
     def _idle_due(self, now: float) -> bool:
         """:func:`idle_exit_due` for the service's receive queue (idle counting starts with the first
