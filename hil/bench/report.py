@@ -315,10 +315,13 @@ the package `hil.bench` ([API reference](api.md)); in short:
   (`/can/frames` alone is 72k of them), record building in `hil/io/schemas.py`, the truth
   comparison (`hil/io/truth.py`) and Rerun batching. `estimate_48h_12s_pipeline_s` isolates the
   pipeline.
-- **latency p99** is a tail of the latency step's samples (300 by default); on a loaded machine it
-  is set by the scheduler descheduling the service, the sender or zenoh's threads, not by the
-  pipeline, whose own processing latency (frame receipt → state record, in `/health`) is reported
-  separately.
+- **latency p99** is a tail of the latency step's samples (300 by default), so the 3rd and 4th
+  largest set it. The service is fresh for the step, and its first two samples take 10–30 ms: the
+  first zenoh puts of its publishers and the first fills of the filter's caches. Later samples wait
+  for no block work: the service does it when idle ([service operations](../guide/service.md)). On a
+  loaded machine the tail is set by the scheduler descheduling the service, the sender or zenoh's
+  threads, not by the pipeline, whose own processing latency (frame receipt → state record, in
+  `/health`) is reported separately.
 - **service rate**: a sender faster than the service does not lose frames; they wait in its receive
   queue ([service operations](../guide/service.md)), so the end-to-end rate is the service's own.
 """

@@ -45,9 +45,9 @@ first lets the zenoh publisher thread put the states just recorded, then takes a
 the last sample boundary, fills the filter's time-keyed caches for the sample expected next
 (:meth:`Pipeline.prefetch`: the time conversion, the RK4 stage geometry of the next ~100 predictions,
 the field model's coefficients; the same bits as when filled on demand, tests/test_prefetch.py) and
-writes the MCAP records held behind queued Foxglove positions.  So the work that comes in blocks
-costs no sample that has come its latency; a bus that keeps the queue full leaves no idle moment,
-and then that work is done where it falls due, as ``hil estimate`` does it.
+writes the MCAP records held behind queued Foxglove positions.  So no sample that has come waits
+behind work that comes in blocks.  A bus that keeps the queue full leaves no idle moment; that work is
+then done where it falls due, as ``hil estimate`` does it.
 
 Health: the pipeline's ``/health`` record every 500 samples, plus one (event ``interval``) every
 :data:`HEALTH_INTERVAL_S` of wall time while frames arrive, so a zenoh watcher sees fresh counters at
@@ -82,8 +82,8 @@ The MCAP is flushed only at *checkpoints*, and every checkpoint first writes the
 :meth:`~hil.pipeline.Pipeline.snapshot` as a message on ``/estimate/snapshot`` (schema
 :data:`SNAPSHOT_SCHEMA`) and then closes the chunk.  A checkpoint is taken right after a sample's
 state was recorded (so between two samples, the point where :meth:`Pipeline.restore` continues
-bit-identically; after the first sample, at the next idle moment, or at the next sample boundary
-when none came) once ``--snapshot-every`` samples (default :data:`DEFAULT_SNAPSHOT_EVERY`) or
+bit-identically; the one after the first sample at once, a later one at the loop's next idle
+moment, or at the next sample boundary if the loop was busy until then) once ``--snapshot-every`` samples (default :data:`DEFAULT_SNAPSHOT_EVERY`) or
 :data:`FLUSH_INTERVAL_S` of wall time have passed since the last one, and right after the first
 sample; besides, at the start (before the ready line, so a kill at any later moment leaves a file
 ``--resume`` continues: one killed before its first sample starts over from the scenario's initial
