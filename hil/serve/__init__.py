@@ -80,25 +80,25 @@ Crash safety and resume (docs/guide/service.md)
 -----------------------------------------------
 The MCAP is flushed only at *checkpoints*, and every checkpoint first writes the pipeline's
 :meth:`~hil.pipeline.Pipeline.snapshot` as a message on ``/estimate/snapshot`` (schema
-:data:`SNAPSHOT_SCHEMA`) and then closes the chunk.  A checkpoint is taken right after a sample's
-state was recorded (so between two samples, the point where :meth:`Pipeline.restore` continues
-bit-identically; the one after the first sample at once, a later one at the loop's next idle
-moment, or at the next sample boundary if the loop was busy until then) once ``--snapshot-every`` samples (default :data:`DEFAULT_SNAPSHOT_EVERY`) or
-:data:`FLUSH_INTERVAL_S` of wall time have passed since the last one, and right after the first
-sample; besides, at the start (before the ready line, so a kill at any later moment leaves a file
-``--resume`` continues: one killed before its first sample starts over from the scenario's initial
-state), once the bus has been quiet for :data:`FLUSH_INTERVAL_S`, after
-:data:`JUNK_FLUSH_INTERVAL_S` when only bad frames arrive, and at the end.  Every snapshot carries
-the time of the filter state it holds (the last processed time tag, also while a resumed run is
-still skipping; the scenario epoch before the first sample) as ``time_utc`` and as its log time.
-So a SIGKILL leaves a file whose readable part (its completed chunks,
-:func:`hil.io.mcap_sink.read_mcap`) ends with a snapshot taken after the last sample it
-holds: the old file and the resumed run's new file together hold every record once.  (Only a chunk
-the mcap writer closes on its own, above 32 MiB, or a checkpoint while the bus carries nothing but
-bad frames can break this; the resumed run then repeats a few records, never a filter step.)  A
-checkpoint while samples flow hands its chunk to the MCAP writer's thread, which compresses and writes
-it a few ms later (:meth:`hil.io.mcap_sink.McapSink.flush` with ``wait=False``); a kill within those ms
-leaves the file ending at the checkpoint before, which is as good a place to resume from.
+:data:`SNAPSHOT_SCHEMA`) and then closes the chunk.  A checkpoint is taken right after a sample's state
+was recorded (so between two samples, the point where :meth:`Pipeline.restore` continues
+bit-identically; the one after the first sample at once, a later one at the loop's next idle moment, or
+at the next sample boundary if the loop was busy until then) once ``--snapshot-every`` samples (default
+:data:`DEFAULT_SNAPSHOT_EVERY`) or :data:`FLUSH_INTERVAL_S` of wall time have passed since the last one,
+and right after the first sample; besides, at the start (before the ready line, so a kill at any later
+moment leaves a file ``--resume`` continues: one killed before its first sample starts over from the
+scenario's initial state), once the bus has been quiet for :data:`FLUSH_INTERVAL_S`, after
+:data:`JUNK_FLUSH_INTERVAL_S` when only bad frames arrive, and at the end.  Every snapshot carries the
+time of the filter state it holds (the last processed time tag, also while a resumed run is still
+skipping; the scenario epoch before the first sample) as ``time_utc`` and as its log time. So a SIGKILL
+leaves a file whose readable part (its completed chunks, :func:`hil.io.mcap_sink.read_mcap`) ends with a
+snapshot taken after the last sample it holds: the old file and the resumed run's new file together hold
+every record once.  (Only a chunk the mcap writer closes on its own, above 32 MiB, or a checkpoint while
+the bus carries nothing but bad frames can break this; the resumed run then repeats a few records, never
+a filter step.)  A checkpoint while samples flow hands its chunk to the MCAP writer's thread, which
+compresses and writes it a few ms later (:meth:`hil.io.mcap_sink.McapSink.flush` with ``wait=False``); a
+kill within those ms leaves the file ending at the checkpoint before, which is as good a place to resume
+from.
 
 ``hil serve --resume RUN.mcap`` reads the last snapshot of RUN.mcap (finished or torn), restores the
 pipeline from it and writes a new MCAP.  The front end can then replay the recording again from
