@@ -100,8 +100,7 @@ def run(args: argparse.Namespace) -> int:
                      smoother=not args.no_extras, literal=not args.no_extras,
                      bound=not args.no_extras)
     n_runs = sum(len(j.runs) for j in jobs)
-    note(f"hil paper: {len(rows)} rows, {len(jobs)} recordings, {n_runs} runs, {args.jobs} jobs; "
-         f"work {work}")
+    note(f"hil paper: {len(rows)} rows, {len(jobs)} recordings, {n_runs} runs; work {work}")
     t0 = time.perf_counter()
     commit = head_commit()
     from hil.campaign import run_campaign
