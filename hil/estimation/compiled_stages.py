@@ -68,12 +68,7 @@ class StageArrays:
         """``(nsub, h, (ms, suns, moons), j)``: :meth:`get`'s geometry as row ``j`` of the arrays
         ``ms`` (J, K, 3, 3), ``suns``, ``moons`` (J, K, 3) of the fill that holds it (C-contiguous, so
         every row is)."""
-        span = float(t1_s) - float(t0_s)
-        if span != self._span:  # rk4_substeps depends on the span alone
-            self._span = span
-            self._sub = rk4_substeps(t0_s, t1_s, self.process.step_s)
-        nsub, h = self._sub
-        key = (EnvironmentCache.key(t0_s), EnvironmentCache.key(t1_s), nsub)
+        nsub, h, key = self._key(t0_s, t1_s)
         hit = self._d.get(key)
         if hit is None:
             self._fill(t0_s, t1_s, nsub, h)
@@ -84,15 +79,20 @@ class StageArrays:
         """Fill the block that holds the prediction ``t₀ → t₁`` (s) now, if no fill holds it yet: what
         :meth:`get_block` would do on its miss, ahead of it (the same fill, so the same values).  True
         when it filled."""
-        span = float(t1_s) - float(t0_s)
-        if span != self._span:
-            self._span = span
-            self._sub = rk4_substeps(t0_s, t1_s, self.process.step_s)
-        nsub, h = self._sub
-        if (EnvironmentCache.key(t0_s), EnvironmentCache.key(t1_s), nsub) in self._d:
+        nsub, h, key = self._key(t0_s, t1_s)
+        if key in self._d:
             return False
         self._fill(t0_s, t1_s, nsub, h)
         return True
+
+    def _key(self, t0_s: float, t1_s: float) -> tuple[int, float, tuple[int, int, int]]:
+        """``(nsub, h, key)`` of the prediction ``t₀ → t₁`` (s)."""
+        span = float(t1_s) - float(t0_s)
+        if span != self._span:  # rk4_substeps depends on the span alone
+            self._span = span
+            self._sub = rk4_substeps(t0_s, t1_s, self.process.step_s)
+        nsub, h = self._sub
+        return nsub, h, (EnvironmentCache.key(t0_s), EnvironmentCache.key(t1_s), nsub)
 
     def _fill(self, t0: float, t1: float, nsub: int, h: float) -> None:
         span = t1 - t0

@@ -214,10 +214,7 @@ class _SamplePrep:
         key = EnvironmentCache.key(t_s)
         e = self.done.get(key)
         if e is None:
-            t = float(t_s)
-            if self.last_t is not None and t != self.last_t:
-                self.period = t - self.last_t
-            self.last_t = t
+            t = self._note_time(t_s)
             if key not in self.ahead:
                 self._interpolate_ahead(t, model)
             e = self.ahead.pop(key)
@@ -242,15 +239,20 @@ class _SamplePrep:
         key = EnvironmentCache.key(t_s)
         if key in self.done or key in self.ahead:
             return False
-        t = float(t_s)
-        if self.last_t is not None and t != self.last_t:
-            self.period = t - self.last_t
-        self.last_t = t
+        t = self._note_time(t_s)
         try:
             self._interpolate_ahead(t, model)
         except DataError:
             return False
         return True
+
+    def _note_time(self, t_s: float) -> float:
+        """Note a sample time asked for (s) and the interval since the last one; returns it as a float."""
+        t = float(t_s)
+        if self.last_t is not None and t != self.last_t:
+            self.period = t - self.last_t
+        self.last_t = t
+        return t
 
     def _interpolate_ahead(self, t: float, model: FieldMeasurementModel) -> None:
         """(M, g, h) at ``t`` and, with a known cadence, at ``t + j·Δt`` for j < ``_PREP_AHEAD``."""

@@ -12,7 +12,7 @@ same calls (``tests/test_mcap_writer.py`` compares the bytes).
 ``background=True`` compresses and writes closed chunks on one worker thread, in order; :meth:`flush`
 and :meth:`finish` wait for it, so what they promise holds as before (``flush(wait=False)`` hands the
 stream's flush to the worker too and returns).  It pays only where a core is free
-for the worker (:class:`hil.io.mcap_sink.McapSink` leaves it off).
+for the worker (:class:`hil.io.mcap_sink.McapSink` leaves it off unless asked; ``hil serve`` asks).
 """
 
 from __future__ import annotations
@@ -188,9 +188,15 @@ class ChunkedMcapWriter:
         if self._pool is None:
             self._write_chunk(c)
             return
+        self._submit(self._write_chunk, c)
+
+    def _submit(self, fn: Any, *args: Any) -> None:
+        """Hand ``fn(*args)`` to the worker, in order, after the oldest pending jobs beyond
+        :data:`_MAX_PENDING` are done."""
+        assert self._pool is not None
         while len(self._pending) >= _MAX_PENDING:
             self._pending.popleft().result()
-        self._pending.append(self._pool.submit(self._write_chunk, c))
+        self._pending.append(self._pool.submit(fn, *args))
 
     def _write_chunk(self, c: _OpenChunk) -> None:
         """Compress one chunk and write it and its message indexes (the library's record order)."""
@@ -236,9 +242,7 @@ class ChunkedMcapWriter:
             self._drain()
             self._stream.flush()
             return
-        while len(self._pending) >= _MAX_PENDING:
-            self._pending.popleft().result()
-        self._pending.append(self._pool.submit(self._stream.flush))
+        self._submit(self._stream.flush)
 
     # ----------------------------------------------------------------- summary
     def finish(self) -> None:
