@@ -8,7 +8,7 @@ dependency), and so does ``importlib.import_module("...")`` with a literal name.
 (2) ``firmware_sim`` imports only hil's library layers: ``hil.physics``, ``hil.geomag``, ``hil.can``,
     ``hil.scenario``, ``hil.truth_csv`` and ``hil.errors`` — never ``hil.estimation``, ``hil.io``,
     the pipeline or a command module.
-(3) The library layers import, of ``hil``, only each other (and the package's data and JIT-cache
+(3) The library layers import, of ``hil``, only each other (and the package's data and JIT
     helpers), so (2) holds transitively.
 (4) hil.physics, hil.geomag and hil.estimation import nothing from hil.io, the CLI, the command
     modules or firmware_sim, and none of the heavy adapter libraries (zenoh, rerun, mcap, can,
@@ -26,8 +26,8 @@ ROOT = Path(__file__).resolve().parents[1]
 #: hil's library layers: what firmware_sim may import.
 LIBRARY = ("hil.physics", "hil.geomag", "hil.can", "hil.scenario", "hil.truth_csv", "hil.errors")
 #: Package infrastructure the library layers may use besides each other (``hil/__init__`` imports the
-#: JIT-cache helper; ``hil.data`` locates the shipped data files).
-LIBRARY_SUPPORT = ("hil", "hil.data", "hil._jit_cache")
+#: JIT-cache helper; ``hil._jit`` is the kernels' ``njit``; ``hil.data`` locates the shipped data files).
+LIBRARY_SUPPORT = ("hil", "hil.data", "hil._jit_cache", "hil._jit")
 
 CORE = ("hil/physics", "hil/geomag", "hil/estimation")
 FORBIDDEN_IN_CORE = ("hil.io", "hil.cli", "hil.serve", "hil.demo", "hil.pipeline", "hil.estimate",

@@ -41,9 +41,9 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 
+from hil._jit import njit
 from hil.estimation.compiled_common import body_from_itrf_kernel
 from hil.estimation.compiled_forces import rk4_points
 from hil.estimation.compiled_ukf import add_corrections_points, field_points, measurement_points

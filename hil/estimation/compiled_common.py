@@ -10,8 +10,7 @@ from __future__ import annotations
 
 import math
 
-from numba import njit
-
+from hil._jit import njit
 from hil.physics.constants import IGRF_REFERENCE_RADIUS_M
 
 __all__ = [

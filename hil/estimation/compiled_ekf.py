@@ -19,8 +19,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
+from hil._jit import njit
 from hil.estimation.compiled_common import gain_step, mat_mul, minus_product, ring_basis, symmetrise_factor
 from hil.estimation.compiled_ukf import solid_harmonics
 from hil.estimation.field_measurement import CORRECTION_GRADIENT_STEP_M

@@ -20,8 +20,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
+from hil._jit import njit
 from hil.estimation.orbit_kernels import (
     BOWRING_ITERATIONS,
     F_BFIXED,

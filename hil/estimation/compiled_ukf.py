@@ -25,8 +25,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
+from hil._jit import njit
 from hil.estimation.compiled_common import (
     body_from_itrf_kernel,
     chol_cross_cov,

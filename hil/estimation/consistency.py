@@ -19,8 +19,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
+from hil._jit import njit
 from hil.estimation.compiled_common import rsw_rows
 
 __all__ = ["N_TERMS", "quadratic_form_solve", "state_error_terms"]

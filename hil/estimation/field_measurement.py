@@ -57,9 +57,9 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
-from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
+from hil._jit import njit
 from hil.errors import ConfigError, DataError, EstimationError
 from hil.estimation.orbit_process import EnvironmentCache
 from hil.estimation.state_layout import StateLayout

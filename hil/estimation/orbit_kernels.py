@@ -29,9 +29,9 @@ import math
 from collections import namedtuple
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 
+from hil._jit import njit
 from hil.physics.constants import (
     AU_M,
     GM_MOON_M3_S2,

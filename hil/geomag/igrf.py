@@ -62,9 +62,9 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
+from hil._jit import njit
 from hil.geomag.shc import DEFAULT_MAX_EXTRAPOLATION_YR, SHCModel, load_generation
 from hil.physics.constants import IGRF_REFERENCE_RADIUS_M
 

@@ -30,9 +30,9 @@ import functools
 import math
 
 import numpy as np
-from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
+from hil._jit import njit
 from hil.errors import ConfigError
 from hil.geomag.igrf import contract, prepare_field, solid_harmonics
 from hil.physics.constants import IGRF_REFERENCE_RADIUS_M

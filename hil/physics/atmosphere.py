@@ -51,8 +51,8 @@ from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
-from numba import njit
 
+from hil._jit import njit
 from hil.errors import DataError
 from hil.physics.force_kernels import (
     bulge_apex_xyz,

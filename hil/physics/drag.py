@@ -18,8 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 import numpy.typing as npt
-from numba import njit
 
+from hil._jit import njit
 from hil.physics.constants import OMEGA_EARTH_RAD_S
 from hil.physics.force_kernels import corotating_drag
 

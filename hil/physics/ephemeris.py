@@ -42,8 +42,8 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-from numba import njit
 
+from hil._jit import njit
 from hil.errors import DataError
 from hil.physics.constants import ARCSEC_RAD, J2000_JD, JULIAN_CENTURY_D, OBLIQUITY_J2000_RAD
 from hil.physics.force_kernels import battin_third_body

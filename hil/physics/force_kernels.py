@@ -32,7 +32,8 @@ import math
 
 import numpy as np
 import numpy.typing as npt
-from numba import njit
+
+from hil._jit import njit
 
 __all__ = [
     "battin_third_body",

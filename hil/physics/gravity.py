@@ -61,9 +61,9 @@ from dataclasses import field as dc_field
 from pathlib import Path
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 
+from hil._jit import njit
 from hil.data import data_path
 from hil.errors import ConfigError, DataError
 

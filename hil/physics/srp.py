@@ -33,8 +33,8 @@ import math
 
 import numpy as np
 import numpy.typing as npt
-from numba import njit
 
+from hil._jit import njit
 from hil.physics.constants import AU_M, SOLAR_PRESSURE_1AU_N_M2, SUN_RADIUS_M, WGS84_A_M
 
 __all__ = [

@@ -47,13 +47,20 @@ SPEED = 240.0
 #: AMD EPYC host, so 600 s left too little margin.
 READY_TIMEOUT_S = 900.0
 RUN_TIMEOUT_S = 300.0
+#: zenoh's DROP congestion control waits 1 ms (guest time) for a transmit-queue slot before it drops
+#: a put.  On the emulated CPU the guest's zenoh threads, the replay, candump and the subscriber
+#: share the vCPUs, and a stalled transmit task can hold a slot for longer than that; the service of
+#: this test waits up to 200 ms instead, so that what it checks is the path, not the guest's speed.
+ZENOH_CONFIG = ("{transport: {link: {tx: {queue: {congestion_control: {drop: {wait_before_drop: 200000}}}}}}}"
+                "  // µs\n")
 SUBSCRIBER = r"""
 import json, signal, sys, threading
 from hil.io.zenoh_io import ZenohWatcher, zenoh_config
 endpoint, out, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
 got = []
 stop = threading.Event()
-signal.signal(signal.SIGTERM, lambda *a: stop.set())
+for sig in (signal.SIGINT, signal.SIGTERM):  # stopped early: still write what arrived
+    signal.signal(sig, lambda *a: stop.set())
 def on_state(rec):
     got.append({"seq": rec["pub"]["seq"], "time_utc": rec["time_utc"], "r": rec["r_j2000_m"]})
     if len(got) >= n:
@@ -141,7 +148,10 @@ def test_front_end_to_service_to_zenoh_and_mcap_with_candump_alongside(
     dump = Candump(CHANNEL, out / "candump")
     serve = sub = None
     try:
-        serve = _wait_ready(_start_serve(out, rec, "serve", CHANNEL, "--zenoh-listen", ep))
+        zcfg = out / "zenoh.json5"
+        zcfg.write_text(ZENOH_CONFIG)
+        serve = _wait_ready(_start_serve(out, rec, "serve", CHANNEL, "--zenoh-listen", ep,
+                                         "--zenoh-config", str(zcfg)))
         sub_out = out / "sub.json"
         sub = Background([PY, "-c", SUBSCRIBER, ep, str(sub_out), str(N_SAMPLES)], out / "sub")
         assert wait_for(lambda: Path(str(sub_out) + ".ready").exists() or not sub.running(), 120.0,
@@ -153,14 +163,17 @@ def test_front_end_to_service_to_zenoh_and_mcap_with_candump_alongside(
                            "socketcan", "--channel", CHANNEL, "--speed", str(SPEED)], out / "play")
         assert _wait(play) == 0, _err(play)
         t_play = time.monotonic() - t0
-        assert wait_for(lambda: not sub.running(), 120.0, poll_s=0.2), "subscriber still waiting for states"
+        sub_done = wait_for(lambda: not sub.running(), 120.0, poll_s=0.2)
         assert _wait(serve) == 0, _err(serve)
     finally:
         for bg in (sub, serve):
             if bg is not None:
                 bg.stop()
         dump.stop()
-    states: list[dict[str, Any]] = json.loads(sub_out.read_text())
+    states: list[dict[str, Any]] = json.loads(sub_out.read_text()) if sub_out.exists() else []
+    seqs = [s["seq"] for s in states]
+    missing = sorted(set(range(N_SAMPLES)) - set(seqs))
+    assert sub_done, f"subscriber still waiting for states: {len(states)} arrived, missing seq {missing}"
     res = read_mcap(out / "serve.mcap")
     assert res.finished
     c = res.topics["/health"][-1]["counters"]
