@@ -181,7 +181,7 @@ def test_front_end_to_service_to_zenoh_and_mcap_with_candump_alongside(
     n = {k: len(v) for k, v in res.topics.items()}
     for topic in ("/mag/sample", "/estimate/state", "/estimate/residual", "/truth/state", "/estimate/error"):
         assert n[topic] == N_SAMPLES, topic
-    assert [s["seq"] for s in states] == list(range(N_SAMPLES))  # every state over zenoh, in order
+    assert seqs == list(range(N_SAMPLES))  # every state over zenoh, in order
     assert [s["r"] for s in states] == [m["r_j2000_m"] for m in res.topics["/estimate/state"]]
     # candump saw exactly the frames the service recorded (ID, data, in order)
     import base64
