@@ -80,14 +80,13 @@ def test_row_table_covers_every_spec6_row_with_its_numbers() -> None:
 #: Tables 2 and 4 start as the paper did (P0 100 km / 100 m/s, the paper's Table 3 value, no acquisition
 #: mode): the derived batch acquisition measured 20 % worse in the 20–48 h window at 600 km.
 PAPER_START = {"sigma_position_km": 100.0, "sigma_velocity_m_s": 100.0, "acquisition": False}
-#: The keys a Table 2–4 file's [filter] may set: the model, the initial error and the noise (the tuning is
+#: The keys a Table 2–5 file's [filter] may set: the model, the initial error and the noise (the tuning is
 #: derived, hil.estimation.tuning).
 MINIMAL_FILTER_KEYS = {"type", "dynamics", "field_model", "estimate_bias", "initial_position_error_km",
                        "initial_velocity_error_m_s", "measurement_noise_nT"}
 
 
-def _common(sc: Scenario, *, dt_s: float = 30.0, noise: float = 20.0, L: int = 11,
-            minimal: bool = True) -> None:
+def _common(sc: Scenario, *, dt_s: float = 30.0, noise: float = 20.0, L: int = 11) -> None:
     f = sc.filter
     assert sc.epoch_utc == "2000-01-01T12:00:00Z" and sc.duration_h == 48.0
     assert sc.sample_interval_s == dt_s
@@ -100,18 +99,14 @@ def _common(sc: Scenario, *, dt_s: float = 30.0, noise: float = 20.0, L: int = 1
     assert sc.orbit.eccentricity_value == 0.0
     assert (sc.orbit.raan_deg, sc.orbit.arg_perigee_deg, sc.orbit.true_anomaly_deg) == (0.0, 0.0, 0.0)
     assert f.initial_velocity_error_m_s == (0.0, 0.0, 0.0)
-    if minimal:  # Tables 2–4: the derived preset fills the tuning; Tables 2 and 4 keep the paper's start
-        written = tomllib.loads((ROOT / "scenarios" / "paper" / f"{sc.name}.toml").read_text())["filter"]
-        allowed = MINIMAL_FILTER_KEYS | (set(PAPER_START) if not sc.name.startswith("table3-") else set())
-        assert set(written) <= allowed, (sc.name, set(written) - allowed)
-        assert f.tuning == "derived"
-        if not sc.name.startswith("table3-"):
-            assert all(getattr(f, k) == v for k, v in PAPER_START.items()), sc.name
-    else:  # Table 5: the paper's own tuning, every key literal
-        assert f.tuning == "paper" and (f.alpha, f.beta, f.kappa) == (1.0, 2.0, "3-L")
-        assert f.process_noise_bstar == 1e-5 and f.sigma_bstar == 0.001
-        assert math.isinf(f.gate_nis)  # the paper's filter: no gate
-        assert not f.acquisition_on and not f.lock_monitor_on
+    # the derived preset fills the tuning; Tables 2 and 4 keep the paper's start
+    written = tomllib.loads((ROOT / "scenarios" / "paper" / f"{sc.name}.toml").read_text())["filter"]
+    keeps_start = sc.name.startswith(("table2-", "table4-"))
+    allowed = MINIMAL_FILTER_KEYS | (set(PAPER_START) if keeps_start else set())
+    assert set(written) <= allowed, (sc.name, set(written) - allowed)
+    assert f.tuning == "derived"
+    if keeps_start:
+        assert all(getattr(f, k) == v for k, v in PAPER_START.items()), sc.name
 
 
 def _literal(rid: str) -> Scenario:
@@ -181,13 +176,26 @@ def test_table5_scenarios_match_the_paper() -> None:
         for tag, dt, inc in (("10s", 10.0, 98.3), ("20s", 20.0, 98.3), ("40s", 40.0, 98.3),
                              ("40s-equatorial", 40.0, 0.0)):
             sc = _sc(f"table5-{ft}-{tag}")
-            _common(sc, dt_s=dt, minimal=False)  # Table 5: the paper's tuning unchanged
+            _common(sc, dt_s=dt)
             f = sc.filter
             assert f.type == ft == _row(f"table5-{ft}-{tag}").filter_type
             assert sc.orbit.perigee_altitude_km == 600.0 and sc.orbit.inclination_deg == inc
             assert f.initial_position_error_km == (10.0, 10.0, 10.0)
-            assert (f.sigma_position_km, f.sigma_velocity_m_s) == (3.0, 3.0)
-            assert f.bstar0 == 0.01 and f.process_noise_acc_m_s2 == 1e-4
+            if ft == "ekf":  # reported beside the UKF rows, with the same derived tuning
+                assert not _row(f"table5-{ft}-{tag}").literal
+                continue
+            # the UKF rows' literal runs: the paper's Table 5 tuning, every key literal
+            lf = _literal(f"table5-{ft}-{tag}").filter
+            assert lf.tuning == "paper" and lf.type == "ukf"
+            assert (lf.sigma_position_km, lf.sigma_velocity_m_s, lf.sigma_bstar) == (3.0, 3.0, 0.001)
+            assert lf.bstar0 == 0.01 and lf.process_noise_acc_m_s2 == 1e-4
+            assert lf.process_noise_acc_rsw_m_s2 is None  # isotropic σ_w
+            assert lf.process_noise_bstar == 1e-5 and lf.process_noise_bias_nT == 0.1
+            assert (lf.alpha, lf.beta, lf.kappa) == (1.0, 2.0, "3-L")
+            assert math.isinf(lf.gate_nis)  # the paper's filter: no gate
+            assert not lf.acquisition_on and not lf.lock_monitor_on
+            assert lf.initial_position_error_km == f.initial_position_error_km
+            assert lf.measurement_noise_nT == f.measurement_noise_nT == 20.0
 
 
 def test_overrides_and_shared_recordings() -> None:
@@ -201,7 +209,7 @@ def test_overrides_and_shared_recordings() -> None:
     assert recording_key(a) != recording_key(row_scenario(p, seed=3))
     assert recording_key(a) != recording_key(row_scenario(p, seed=2, duration_h=2.0))
     jobs = paper.plan_jobs([_row("table5-ukf-10s"), _row("table5-ekf-10s")], [1, 2], ["paper", "realistic"],
-                           "/nonexistent", fig_cases=False, smoother=False, bound=False)
+                           "/nonexistent", fig_cases=False, smoother=False, literal=False, bound=False)
     assert len(jobs) == 2 and all(len(j.runs) == 4 for j in jobs)
     assert {(r.filter_type, r.regime) for r in jobs[0].runs} == {(t, g) for t in ("ukf", "ekf")
                                                                   for g in ("paper", "realistic")}
@@ -237,7 +245,7 @@ def test_literal_tuning_runs_ride_on_the_row_recording() -> None:
     jobs = paper.plan_jobs([row], [1], ["paper"], "/nonexistent", fig_cases=False, smoother=False,
                            literal=False, bound=False)
     assert [r.kind for r in jobs[0].runs] == ["row"]
-    assert not _row("table5-ukf-10s").literal  # Table 5 runs the paper's own tuning
+    assert _row("table5-ukf-10s").literal and not _row("table5-ekf-10s").literal
 
 
 def test_bound_runs_drop_only_the_process_noise() -> None:

@@ -159,7 +159,7 @@ def _paper_window_table(res: dict[str, Any]) -> list[str]:
 
 
 def _literal_table(res: dict[str, Any]) -> list[str]:
-    """Tables 2–4 with the paper's literal tuning beside the scenario files'."""
+    """Tables 2–5 (the UKF rows of Table 5) with the paper's literal tuning beside the scenario files'."""
 
     def line(r: dict[str, Any]) -> str:
         a = r["literal"]
@@ -171,14 +171,16 @@ def _literal_table(res: dict[str, Any]) -> list[str]:
 
     lit = [r for r in res["rows"] if r.get("literal") and "paper" in r["regimes"]]
     return _table(lit, _head(
-        "Tables 2–4 with the paper's literal tuning (paper regime; reported, not judged)",
+        "Tables 2–5 with the paper's literal tuning (paper regime; reported, not judged)",
         ["row", "paper avg (max)", "literal: overrides", "literal avg", "literal max", "σ_pos",
          "3σ cov R/A/C", "ours (scenario file) avg / max"],
-        "The scenario files use P0 = 100 km / 100 m/s (Tables 2 and 4; the paper: 30 km / 30 m/s) and "
-        "σ_w per RSW axis from the gravity Case E leaves out (the paper: isotropic 1e-5 m/s²); the "
-        "reasons are in each file's header; Table 3 also runs in acquisition mode with underweighting. "
-        "These runs put the paper's values back on the same recordings (and Table 3's acquisition "
-        "mode off)."), line)
+        "The scenario files name only the filter, the field model, the initial error and the noise; "
+        "every tuning key is derived from the models (σ_w per RSW axis from the gravity Case E leaves "
+        "out, P0 from the initial error, κ = 0, batch acquisition, the field model's error states). "
+        "Tables 2 and 4 keep the paper's start, P0 = 100 km / 100 m/s without acquisition. These runs "
+        "put the paper's own tuning back on the same recordings: §III's P0, isotropic σ_w 1e-5 m/s² "
+        "and κ = 3 − L for Tables 2–4, the Table 5 tuning (P0 3 km / 3 m/s, B*0 0.01, σ_w 1e-4 m/s², "
+        "κ = 3 − L, no gate) for the UKF rows of Table 5."), line)
 
 
 def _bound_table(res: dict[str, Any]) -> list[str]:

@@ -23,8 +23,8 @@ __all__ = [
     "WINDOW_H", "MAGSAT_WINDOW_H", "QUICK_DURATION_H", "AVG_FACTOR", "MAX_FACTOR", "BIAS_FACTOR",
     "MAGSAT_ACQUIRE_H", "SMOOTHER_TARGET", "REGIME_FIELD", "REGIME_OVERRIDES", "REGIME_SETS", "TABLES",
     "REPO_ROOT", "SCENARIO_DIR", "MAGSAT_RECORDING", "MAGSAT_RECORDING_SEED", "RESULTS_FORMAT", "RAW_RESULTS",
-    "PaperRow", "LITERAL_T2_T4", "LITERAL_T3", "BOUND_OVERRIDES", "has_bound", "side_runs", "ROWS",
-    "MAGSAT_ROWS", "FIG1_CASES", "ALL_ROWS", "select_rows", "default_work",
+    "PaperRow", "LITERAL_T2_T4", "LITERAL_T3", "LITERAL_T5", "BOUND_OVERRIDES", "has_bound", "side_runs",
+    "ROWS", "MAGSAT_ROWS", "FIG1_CASES", "ALL_ROWS", "select_rows", "default_work",
 ]
 
 #: Statistics window of every §6 row, h since the epoch (the paper's "nontransient state").
@@ -74,7 +74,8 @@ class PaperRow:
     ``paper_window_h``: the paper's own window when it differs from 20–48 h.  ``sample_every``: MAGSAT
     decimation factor; ``overrides``: ``[filter]`` keys set on top of the scenario file.  ``literal``:
     ``[filter]`` keys that put back the paper's own tuning where the scenario file departs from it
-    (Tables 2–4: P0 and σ_w, explained in each file's header); ``hil paper`` runs those too, beside.
+    (Tables 2–4: P0, σ_w and κ; the UKF rows of Table 5: the paper's Table 5 tuning); ``hil paper`` runs
+    those too, beside.
     """
 
     id: str
@@ -100,9 +101,10 @@ class PaperRow:
         return SCENARIO_DIR / self.scenario
 
 
-#: The paper's own P0, σ_w and κ for Tables 2 and 4 (§III.A, §III.C) and Table 3 (§III.B), where the scenario
-#: files use P0 = 100 km / 100 m/s, σ_w per RSW axis from the unmodelled gravity and κ = 0, and Table 3 an
-#: acquisition mode with underweighting (see their headers).  ``None`` unsets a key (isotropic σ_w).
+#: The paper's own P0, σ_w and κ for Tables 2 and 4 (§III.A, §III.C) and Table 3 (§III.B), and its Table 5
+#: tuning (§III.D), on top of scenario files whose ``[filter]`` is the minimal one (the derived preset fills
+#: the tuning; Tables 2 and 4 keep the paper's start, P0 100 km / 100 m/s without acquisition).  ``None``
+#: unsets a key (isotropic σ_w).
 _ISOTROPIC: tuple[tuple[str, Any], ...] = (("process_noise_acc_rsw_m_s2", None),)
 LITERAL_T2_T4: tuple[tuple[str, Any], ...] = (("tuning", "paper"), ("sigma_position_km", 30.0),
                                               ("sigma_velocity_m_s", 30.0), ("process_noise_acc_m_s2", 1e-5),
@@ -110,6 +112,13 @@ LITERAL_T2_T4: tuple[tuple[str, Any], ...] = (("tuning", "paper"), ("sigma_posit
 LITERAL_T3: tuple[tuple[str, Any], ...] = (("tuning", "paper"), ("sigma_position_km", 100.0),
                                            ("sigma_velocity_m_s", 100.0), ("process_noise_acc_m_s2", 1e-5),
                                            *_ISOTROPIC, ("kappa", "3-L"), ("acquisition", False))
+LITERAL_T5: tuple[tuple[str, Any], ...] = (("tuning", "paper"), ("sigma_position_km", 3.0),
+                                           ("sigma_velocity_m_s", 3.0), ("sigma_bstar", 0.001),
+                                           ("bstar0", 0.01),
+                                           ("process_noise_acc_m_s2", 1e-4), *_ISOTROPIC,
+                                           ("process_noise_bstar", 1e-5), ("process_noise_bias_nT", 0.1),
+                                           ("alpha", 1.0), ("beta", 2.0), ("kappa", "3-L"),
+                                           ("gate_nis", math.inf))
 
 #: The information bound of a row: the same filter, recording and P0 with *no* process noise.  Its
 #: covariance is then the prior plus the Fisher information of every |B| sample so far, linearised along
@@ -153,7 +162,8 @@ def _t4(name: str, label: str, avg: float, mx: float, criterion: str = "ukf",
 
 def _t5(ft: str, dt: str, label: str, avg: float, mx: float, rac: tuple[float, float, float]) -> PaperRow:
     return PaperRow(f"table5-{ft}-{dt}", "table5", f"{ft.upper()} {label}", f"table5-{ft}-{dt}.toml", avg, mx,
-                    filter_type=ft, criterion="ukf" if ft == "ukf" else "ekf", paper_rac_max_km=rac)
+                    filter_type=ft, criterion="ukf" if ft == "ukf" else "ekf", paper_rac_max_km=rac,
+                    literal=LITERAL_T5 if ft == "ukf" else ())
 
 
 #: Every row of docs/paper/README.md except MAGSAT, in the paper's order.
