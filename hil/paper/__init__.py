@@ -55,6 +55,9 @@ Extras
   (:func:`hil.estimation.setup.build_filter`, ``record_history`` switched on, driven by the same
   :class:`hil.pipeline.Pipeline`); its average RSS over 20–48 h is compared with the filter's
   (target ≤ 0.5 ×), and so are their own covariances (the σ ratio).
+* Literal tuning: every row of Tables 2–4 and the UKF rows of Table 5 also run with the paper's own
+  tuning on top of their scenario files (:data:`LITERAL_T2_T4`, :data:`LITERAL_T3`, :data:`LITERAL_T5`;
+  paper regime, every seed; reported, not judged).
 * Information bound: every judged UKF row of Tables 2–5 also runs with no process noise
   (:data:`BOUND_OVERRIDES`, paper regime, every seed).  That filter's σ_pos is the linearised Bayesian
   Cramér–Rao bound of the row — what its |B| samples can give with perfect dynamics — and the table
