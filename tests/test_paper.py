@@ -70,7 +70,7 @@ def test_row_table_covers_every_spec6_row_with_its_numbers() -> None:
     rec = ROOT / "recordings" / "magsat-1980-02-02" / "scenario.toml"
     assert all(r.scenario_path == rec for r in MAGSAT_ROWS)
     for rid in ("magsat-ukf-60s", "magsat-ekf-60s"):
-        assert _row(rid).sample_every == 5 and dict(_row(rid).overrides)["acquisition_underweight"] == 2.0
+        assert _row(rid).sample_every == 5 and not _row(rid).overrides  # the recording's own [filter]
     # criteria: UKF judged, EKF beside, the bias pair judged against each other
     assert {r.id for r in ROWS if r.criterion == "ekf"} == {i for i in SPEC6 if i.startswith("table5-ekf")}
     assert _row("table4-bias50-noest").criterion == "bias_noest"

@@ -41,11 +41,9 @@ Verdict (:func:`verdict`, the done criteria)
   jumps): RSS below 5 km for good within 12 h and the maximum over 24–36 h ≤ 2 × the paper's (~2 km at
   12 s, ≤ 3 km at 60 s).  The 12 s recording ``recordings/magsat-1980-02-02`` (seed 1980) is the
   headline; with ``--seeds`` it is regenerated with those seeds too.  The 60 s variant keeps every
-  5th sample (re-encoded with consecutive counters, as a 60 s sensor would send them) and sets
-  ``acquisition.underweight = 2.0`` for both filters (the recording's 12 s setting is 10; an earlier prototype
-  saw underweighting harmful at 60 s for its UKF.  Measured here on the recording at 60 s: the UKF is
-  insensitive to it, max 24–36 h 5.05 / 5.00 / 5.04 km for f = 1 / 2 / 3, while the EKF diverges with
-  f = 1 (10⁴ km) and converges with f = 2–5 (max 5.1–5.4 km); f = 2 keeps one tuning for both).
+  5th sample (re-encoded with consecutive counters, as a 60 s sensor would send them), with the
+  recording's own ``[filter]`` unchanged (docs/robust-defaults.md measures it against the
+  ``acquisition.underweight = 2.0`` the 60 s rows once set).
 * Realistic-regime rows are reported, never judged (the paper has no such numbers).
 
 Extras

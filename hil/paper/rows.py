@@ -189,12 +189,11 @@ ROWS: tuple[PaperRow, ...] = (
 #: The MAGSAT row (paper §III.E, Fig. 5): UKF and EKF at 12 s and 60 s; maxima over 24–36 h.
 MAGSAT_ROWS: tuple[PaperRow, ...] = (
     PaperRow("magsat-ukf-12s", "magsat", "UKF 12 s", "magsat", None, 2.0, criterion="magsat"),
-    PaperRow("magsat-ukf-60s", "magsat", "UKF 60 s", "magsat", None, 3.0, criterion="magsat", sample_every=5,
-             overrides=(("acquisition_underweight", 2.0),)),
+    PaperRow("magsat-ukf-60s", "magsat", "UKF 60 s", "magsat", None, 3.0, criterion="magsat", sample_every=5),
     PaperRow("magsat-ekf-12s", "magsat", "EKF 12 s", "magsat", None, 4.0, filter_type="ekf",
              criterion="magsat_ekf"),
     PaperRow("magsat-ekf-60s", "magsat", "EKF 60 s", "magsat", None, None, filter_type="ekf",
-             criterion="magsat_ekf", sample_every=5, overrides=(("acquisition_underweight", 2.0),)),
+             criterion="magsat_ekf", sample_every=5),
 )
 
 #: Fig. 1 / Table 2 at 400 km for the other dynamic models: paper avg (max), km.
