@@ -154,8 +154,10 @@ def test_front_end_to_service_to_zenoh_and_mcap_with_candump_alongside(
                                          "--zenoh-config", str(zcfg)))
         sub_out = out / "sub.json"
         sub = Background([PY, "-c", SUBSCRIBER, ep, str(sub_out), str(N_SAMPLES)], out / "sub")
-        assert wait_for(lambda: Path(str(sub_out) + ".ready").exists() or not sub.running(), 120.0,
-                        poll_s=0.2)
+        # the subscriber imports zenoh and opens its session on the emulated CPU too: the service's budget
+        ready = wait_for(lambda: Path(str(sub_out) + ".ready").exists() or not sub.running(), READY_TIMEOUT_S,
+                         poll_s=0.2)
+        assert ready, f"the subscriber did not declare its subscription: {_err(sub)}"
         assert sub.running(), _err(sub)
         time.sleep(1.0)  # the subscription's declaration reaches the service
         t0 = time.monotonic()
@@ -163,7 +165,7 @@ def test_front_end_to_service_to_zenoh_and_mcap_with_candump_alongside(
                            "socketcan", "--channel", CHANNEL, "--speed", str(SPEED)], out / "play")
         assert _wait(play) == 0, _err(play)
         t_play = time.monotonic() - t0
-        sub_done = wait_for(lambda: not sub.running(), 120.0, poll_s=0.2)
+        sub_done = wait_for(lambda: not sub.running(), RUN_TIMEOUT_S, poll_s=0.2)
         assert _wait(serve) == 0, _err(serve)
     finally:
         for bg in (sub, serve):
