@@ -82,3 +82,25 @@ def test_page_from_json_measures_nothing(tmp_path: Path, monkeypatch: pytest.Mon
     assert "| benchmark | measured | target |" in capsys.readouterr().out
     assert hil_main(["bench", "--from-json", str(src), "--quick"]) == 2
     assert hil_main(["bench", "--from-json", str(tmp_path / "missing.json")]) == 2
+
+
+def _step(tag: str, target: float, e2e: float, lost: int) -> dict[str, Any]:
+    return {"step": tag, "target_frames_per_s": target, "end_to_end_frames_per_s": e2e, "frames_lost": lost}
+
+
+def test_the_service_figure_is_the_whole_recordings_at_zero_loss_only() -> None:
+    from hil.bench.service import service_figures
+
+    lat = {"step": "latency", "latency_p50_ms": 1.0, "latency_p99_ms": 2.0}
+    ramp = [_step("rate0", 1000.0, 1000.0, 0), _step("rate1", 8000.0, 7000.0, 0),
+            _step("rate2", 10000.0, 6500.0, 3)]
+    kept = service_figures([*ramp, _step("whole", 8000.0, 5000.0, 0)], lat)
+    assert kept["service_frames_per_s"] == 5000.0 and kept["service_frames_lost"] == 0
+    assert kept["service_ramp_frames_per_s"] == 7000.0 and kept["service_best_step"] == "whole"
+    assert "service_error" not in kept and kept["latency_p99_ms"] == 2.0
+    lost = service_figures([*ramp, _step("whole", 8000.0, 5000.0, 12)], lat)
+    assert lost.get("service_frames_per_s") is None and lost["service_frames_lost"] == 12
+    assert "lost 12 frames" in lost["service_error"]
+    # without a whole-recording step (--quick): the best ramp step that lost nothing
+    short = service_figures(ramp, lat)
+    assert short["service_frames_per_s"] == 7000.0 and short["service_best_step"] == "rate1"

@@ -72,15 +72,17 @@ What is measured (all on the shipped recording ``recordings/magsat-1980-02-02``,
   rule 2,
   ``tests/test_layers.py``.)  *Throughput*: a fresh service per step, steps at increasing target
   frame rates (500 to 10,000 frames/s, about 4 s of frames each, stopping after the first step that
-  loses frames); frames
+  loses frames), then the whole recording (step ``whole``: all 72,005 frames of the 48 h) at the
+  highest target rate of a ramp step that lost nothing; frames
   lost = frames sent − ``counters.frames`` of the service's final ``/health`` record in its MCAP.
   The service reads the socket into a queue and may fall behind without losing anything, so the
   rate reported is end to end: frames received / (arrival of the step's last ``state`` at the zenoh
   subscriber − send time of its first frame) — frames decoded, filtered, recorded and published
-  per second.  ``service_frames_per_s`` is the highest such rate of a step with zero frames lost,
-  ``service_frames_lost`` the frames lost in that step (0 when there is one; else the loss of the
-  first step); each step also reports its send rate and ``last_state_lag_s`` (how far processing
-  trailed the sender).  *Latency* (a separate
+  per second.  ``service_frames_per_s`` is that rate of the whole recording, when it lost nothing
+  (else no figure, and the loss in ``notes``), ``service_frames_lost`` the frames it lost;
+  ``service_ramp_frames_per_s`` is the highest rate of a ramp step with zero frames lost, over its
+  first hours only.  Each step also reports its send rate and ``last_state_lag_s`` (how far
+  processing trailed the sender).  *Latency* (a separate
   paced step, default 600× real time = 250 frames/s): from ``bus.send()`` of a sample's completing
   (fifth) CAN frame in the bench process to the arrival of that sample's ``hil/<sc>/state`` message
   at a zenoh subscriber in the same process (both ``time.time()``), matched by the sample's time

@@ -56,9 +56,11 @@ def format_table(r: dict[str, Any]) -> str:
         ("  … pipeline only (no outputs)", _fmt(r.get("estimate_48h_12s_pipeline_s"), " s", 2),
          tgt("estimate_48h_12s_pipeline_s")),
         ("  … warm-up call on 0.5 h (compile/cache)", _fmt(r.get("estimate_warmup_s"), " s", 2), ""),
-        ("service throughput, zero loss", _fmt(r.get("service_frames_per_s"), " frames/s", 0),
-         tgt("service_frames_per_s")),
+        ("service throughput, zero loss, whole recording",
+         _fmt(r.get("service_frames_per_s"), " frames/s", 0), tgt("service_frames_per_s")),
         ("service frames lost at that rate", _fmt(r.get("service_frames_lost")), ""),
+        ("  … best ramp step (its first hours)", _fmt(r.get("service_ramp_frames_per_s"), " frames/s", 0),
+         ""),
         ("latency CAN frame → zenoh state, p50", _fmt(r.get("latency_p50_ms"), " ms", 2), ""),
         ("latency CAN frame → zenoh state, p99", _fmt(r.get("latency_p99_ms"), " ms", 2),
          tgt("latency_p99_ms")),
@@ -81,7 +83,8 @@ _TARGET_FIGURES: dict[str, tuple[str, str, int]] = {
     "speedup_vs_filterpy": ("speed-up over FilterPy's UKF, same models", "×", 1),
     "estimate_48h_12s_s": ("`hil estimate` 48 h at 12 s, MCAP + RRD + truth", " s", 2),
     "estimate_48h_12s_pipeline_s": ("`hil estimate` 48 h at 12 s, pipeline only", " s", 2),
-    "service_frames_per_s": ("`hil serve` end-to-end rate at zero loss", " frames/s", 0),
+    "service_frames_per_s": ("`hil serve` end-to-end rate at zero loss, whole 48 h recording",
+                             " frames/s", 0),
     "latency_p99_ms": ("latency CAN frame → zenoh state, p99", " ms", 2),
 }
 #: The peers of the page: (comparison, our figure [µs], the peer's figure [µs], position agreement [m]).
@@ -252,7 +255,9 @@ _KEYS_MEASURED: tuple[tuple[str, str], ...] = (
      "`hil estimate` over the shipped 48 h recording at 12 s (14,401 samples) with MCAP + RRD + truth"),
     ("`estimate_48h_12s_pipeline_s`", "the same, pipeline only (no outputs, no truth)"),
     ("`service_frames_per_s`, `service_frames_lost`",
-     "`hil serve` over udp_multicast → zenoh + MCAP + RRD, end to end, and the frames it lost"),
+     "`hil serve` over udp_multicast → zenoh + MCAP + RRD, end to end over the whole 48 h recording "
+     "(72,005 frames) at the highest rate of a ramp step that lost nothing, and the frames it lost; "
+     "`service_ramp_frames_per_s` beside it: the best ramp step's rate, over its first hours only"),
     ("`latency_p50_ms`, `latency_p99_ms`", "CAN frame → zenoh state, paced at 250 frames/s"),
     ("`campaign_runs_per_min`, `campaign_serial_runs_per_min`, `campaign_speedup`",
      "`hil sweep` runs per minute through a local dask cluster (one worker per usable core, its start "

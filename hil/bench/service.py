@@ -17,7 +17,7 @@ from typing import Any, TextIO
 
 from hil.bench.figures import FRAMES_PER_SAMPLE
 
-__all__ = ["service_bench"]
+__all__ = ["service_bench", "service_figures"]
 
 #: Completing frame of a sample (MAG_QUAT_B, the fifth of five): its send time starts the latency.
 _LAST_FRAME_ID = 0x105
@@ -226,8 +226,12 @@ def _step_figures(out: dict[str, Any], health: dict[str, Any], rx_t: dict[int, f
 def service_bench(rec_dir: str | Path, work_dir: str | Path, *, rates_fps: Sequence[float] = (
         500.0, 1000.0, 2000.0, 3000.0, 4500.0, 6000.0, 8000.0, 10000.0), step_s: float = 4.0,
         latency_speed: float = 600.0, latency_samples: int = 300, quick: bool = False,
-        progress: TextIO | None = None) -> dict[str, Any]:
-    """Service throughput and latency over a real cross-process bus (:mod:`hil.bench`)."""
+        whole: bool = True, progress: TextIO | None = None) -> dict[str, Any]:
+    """Service throughput and latency over a real cross-process bus (:mod:`hil.bench`).
+
+    The ramp of ``rates_fps`` (``step_s`` of frames each) finds the rate the service keeps up with;
+    with ``whole`` the whole recording is then sent at the highest target rate of a step that lost
+    nothing, and ``service_frames_per_s`` and ``service_frames_lost`` are that run's."""
     import importlib.util
 
     if importlib.util.find_spec("hil.serve") is None:
@@ -250,13 +254,43 @@ def service_bench(rec_dir: str | Path, work_dir: str | Path, *, rates_fps: Seque
                                f"lost {st.get('frames_lost')}\n")
             if st.get("error") or st.get("frames_lost", 1) != 0:
                 break
+        kept = [s for s in steps if not s.get("error") and s.get("frames_lost") == 0]
+        if whole and kept:
+            rate = max(float(s["target_frames_per_s"]) for s in kept)
+            st = _service_step(d, work, "whole", _frames_of_samples(d, 10**9), rate, measure_latency=False)
+            steps.append(st)
+            if progress is not None:
+                progress.write(f"hil bench: service, the whole recording at {rate:g} frames/s: sent "
+                               f"{st.get('frames_sent')}, lost {st.get('frames_lost')}\n")
         frames = _frames_of_samples(d, latency_samples)
         span = frames[-1][0] - frames[0][0]
         rate = latency_speed * (len(frames) - 1) / span
         lat_step = _service_step(d, work, "latency", frames, rate, measure_latency=True)
+    return service_figures(steps, lat_step)
+
+
+def service_figures(steps: Sequence[dict[str, Any]], lat_step: dict[str, Any]) -> dict[str, Any]:
+    """The service figures of the throughput ``steps`` and the latency step (:func:`service_bench`):
+    ``service_frames_per_s`` of the ``whole`` step when there is one and it lost nothing (else none,
+    and ``service_error`` says why), of the best ramp step with zero loss without one."""
+    steps = list(steps)
     ok = [s for s in steps if not s.get("error") and s.get("frames_lost") == 0]
     out: dict[str, Any] = {"service_steps": steps, "service_latency_step": lat_step}
-    if ok:
+    whole_step = next((s for s in steps if s.get("step") == "whole"), None)
+    ramp_ok = [s for s in ok if s is not whole_step]
+    if ramp_ok:
+        out["service_ramp_frames_per_s"] = max(s.get("end_to_end_frames_per_s", 0.0) for s in ramp_ok)
+    if whole_step is not None:  # the figure is the whole recording's, at zero loss only
+        out["service_frames_lost"] = whole_step.get("frames_lost")
+        out["service_best_step"] = "whole"
+        if whole_step.get("error"):
+            out["service_error"] = f"whole recording: {whole_step['error']}"
+        elif whole_step.get("frames_lost") != 0:
+            out["service_error"] = (f"the whole recording lost {whole_step.get('frames_lost')} frames at "
+                                    f"{whole_step.get('target_frames_per_s'):g} frames/s")
+        else:
+            out["service_frames_per_s"] = whole_step.get("end_to_end_frames_per_s")
+    elif ok:
         best = max(ok, key=lambda s: s.get("end_to_end_frames_per_s", 0.0))
         out["service_frames_per_s"] = best.get("end_to_end_frames_per_s")
         out["service_frames_lost"] = best["frames_lost"]

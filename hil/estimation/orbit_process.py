@@ -201,13 +201,13 @@ class EnvironmentCache:
         # the time alone, never on the history of requests, so a resumed run is bit-identical.
         tt = np.array(ks, dtype=np.float64) / _KEY_PER_S
         time = self.env.epoch.plus_seconds(tt)
-        st = self.env.at_time(tt, time)
+        m_all, sun_all, moon_all = self.env.geometry(time)
         dy = np.asarray(time.decimal_year_utc, dtype=np.float64).reshape(-1)
         cid = self._next_id
         self._next_id += 1
-        m = np.ascontiguousarray(np.asarray(st.m_j2000_to_itrf).reshape(-1, 3, 3))
-        sun = np.ascontiguousarray(np.asarray(st.sun_j2000_m).reshape(-1, 3))
-        moon = np.ascontiguousarray(np.asarray(st.moon_j2000_m).reshape(-1, 3))
+        m = np.ascontiguousarray(m_all.reshape(-1, 3, 3))
+        sun = np.ascontiguousarray(sun_all.reshape(-1, 3))
+        moon = np.ascontiguousarray(moon_all.reshape(-1, 3))
         self._chunks[cid] = (m, sun, moon, dy)
         for row, k in enumerate(ks):
             index[k] = (cid, row)

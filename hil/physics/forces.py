@@ -205,6 +205,15 @@ class Environment:
         """:meth:`at` with the epochs ``time`` = ``epoch.plus_seconds(t_s)`` already built (a caller
         that needs other scales of the same epochs then computes them once)."""
         t = np.asarray(t_s, dtype=np.float64)
+        m, sun, moon = self.geometry(time)
+        utc = (np.datetime64("1970-01-01T00:00:00", "ms")
+               + np.round(np.asarray(time.unix_utc) * 1e3).astype("int64").astype("timedelta64[ms]"))
+        return EnvState(t, np.asarray(m), np.asarray(sun), np.asarray(moon), np.asarray(utc))
+
+    def geometry(self, time: Time) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """``(M (…, 3, 3), r_sun (…, 3), r_moon (…, 3))`` at the epochs ``time``: the J2000 → ITRF
+        rotation and the geocentric J2000 Sun and Moon positions, m, of :meth:`at_time` without its UTC
+        instants."""
         m = j2000_to_itrf_matrix(time, interpolated=self.orientation == "interpolated")
         if self.third_body == "de421":
             assert self._de421 is not None
@@ -212,9 +221,7 @@ class Environment:
         else:
             sun = sun_position_j2000_m(time.tt_jd)
             moon = moon_position_j2000_m(time.tt_jd)
-        utc = (np.datetime64("1970-01-01T00:00:00", "ms")
-               + np.round(np.asarray(time.unix_utc) * 1e3).astype("int64").astype("timedelta64[ms]"))
-        return EnvState(t, np.asarray(m), np.asarray(sun), np.asarray(moon), np.asarray(utc))
+        return np.asarray(m), np.asarray(sun), np.asarray(moon)
 
 
 def acceleration_j2000_m_s2(model: ForceModel, env: EnvState, r_j2000_m: ArrayLike, v_j2000_m_s: ArrayLike,
