@@ -18,11 +18,14 @@ from hil.estimation.setup import CONSIDER_FALLBACK_SIGMA_NT, build_filter, field
 from hil.geomag.igrf import field_itrf_nT
 from hil.geomag.model_error import (
     NMAX,
+    POPULATION,
     carried_degrees,
     coefficient_sigma_nT,
     correlation_time_s,
     degree_error_table,
     equivalent_white_sigma_nT,
+    fit_rotation_rad,
+    forecast_rotation_rad,
     interpolation_shape,
     magnitude_sigma_nT,
     main_field_is_definitive,
@@ -252,6 +255,28 @@ def test_rotation_derivative_and_sigma() -> None:
     sig[1] = 5.0
     assert rotation_sigma_rad(g, h, sig, 1) == pytest.approx(5.0 / math.hypot(g[1, 1], h[1, 1]), rel=1e-12)
     assert rotation_sigma_rad(g, h, np.zeros(NMAX + 1), 1) == 0.0
+
+
+def test_a_rotation_is_fitted_back_and_the_forecasts_lie_east_of_the_field() -> None:
+    """A field rotated by a known ψ (plus noise of σ far below its signal) gives ψ back within its σ_ψ,
+    and σ_ψ is :func:`rotation_sigma_rad`'s.  The generations' forecasts three years on (degrees 1–10,
+    against IGRF14) all lie east of the field: the westward drift under-predicted in every one."""
+    g, h = load_generation("IGRF8").coefficients(2002.0)
+    psi = 2e-4
+    m = np.arange(g.shape[1])[None, :]
+    gr = g * np.cos(m * psi) - h * np.sin(m * psi)
+    hr = h * np.cos(m * psi) + g * np.sin(m * psi)
+    sig = np.zeros(NMAX + 1)
+    sig[1:11] = 0.5
+    rng = np.random.default_rng(5)
+    noisy_g = gr + np.where(np.arange(NMAX + 1)[:, None] >= 1, 0.5 * rng.standard_normal(g.shape), 0.0)
+    fit, s_fit = fit_rotation_rad(noisy_g, hr, g, h, sig, 1, 10)
+    assert s_fit == pytest.approx(rotation_sigma_rad(g[:11, :11], h[:11, :11], sig[:11], 1), rel=1e-12)
+    assert abs(fit - psi) < 4.0 * s_fit + 1e-3 * psi  # the noise, and the second order of the rotation
+    assert fit_rotation_rad(g, h, g, h, sig)[0] == 0.0
+    for name in POPULATION:
+        p3, s3 = forecast_rotation_rad(name, 3.0)
+        assert p3 > 0.0 and s3 > 0.0, name
 
 
 def test_equivalent_white_noise_is_the_variance_of_a_correlated_mean() -> None:

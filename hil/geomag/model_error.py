@@ -56,9 +56,10 @@ from hil.errors import ConfigError
 from hil.physics.constants import IGRF_REFERENCE_RADIUS_M
 
 __all__ = ["POPULATION", "REFERENCE_GENERATION", "RELEASE_YEAR", "carried_degrees", "coefficient_sigma_nT",
-           "correlation_time_s", "degree_error_table", "equivalent_white_sigma_nT", "interpolation_shape",
-           "magnitude_sigma_nT", "magnitude_variance_by_degree_nT2", "main_field_is_definitive",
-           "newest_main_field_epoch", "omission_sigma_nT", "rotation_derivative", "rotation_sigma_rad"]
+           "correlation_time_s", "degree_error_table", "equivalent_white_sigma_nT", "fit_rotation_rad",
+           "forecast_rotation_rad", "interpolation_shape", "magnitude_sigma_nT",
+           "magnitude_variance_by_degree_nT2", "main_field_is_definitive", "newest_main_field_epoch",
+           "omission_sigma_nT", "rotation_derivative", "rotation_sigma_rad"]
 
 FloatArray = NDArray[np.float64]
 
@@ -307,3 +308,40 @@ def rotation_sigma_rad(g: FloatArray, h: FloatArray, sigma_by_degree_nT: FloatAr
             d2 = float(np.sum(dg[k, : k + 1] ** 2) + np.sum(dh[k, : k + 1] ** 2))
             info += d2 / sigma_by_degree_nT[k] ** 2
     return 1.0 / math.sqrt(info) if info > 0.0 else 0.0
+
+
+def fit_rotation_rad(g: FloatArray, h: FloatArray, g_ref: FloatArray, h_ref: FloatArray,
+                     sigma_by_degree_nT: FloatArray, n_min: int = 1, n_max: int = NMAX
+                     ) -> tuple[float, float]:
+    """``(ψ, σ_ψ)``, rad: the rotation east about the ITRF z axis of the field ``g_ref``, ``h_ref`` that
+    best fits the difference ``(g, h) − (g_ref, h_ref)`` over degrees ``n_min``–``n_max``, and its σ
+    were that difference independent per coefficient with ``sigma_by_degree_nT`` (index = degree).
+
+    Weighted least squares along :func:`rotation_derivative` d of the reference, weights σ_n⁻²:
+    ψ = dᵀ Σ⁻¹ e / dᵀ Σ⁻¹ d, σ_ψ = (dᵀ Σ⁻¹ d)^(−1/2) (:func:`rotation_sigma_rad` for those degrees)."""
+    top = min(int(n_max), g.shape[0] - 1, g_ref.shape[0] - 1, int(np.asarray(sigma_by_degree_nT).size) - 1)
+    dg, dh = rotation_derivative(g_ref, h_ref, int(n_min))
+    num = den = 0.0
+    for n in range(max(int(n_min), 1), top + 1):
+        if sigma_by_degree_nT[n] > 0.0:
+            w = 1.0 / float(sigma_by_degree_nT[n]) ** 2
+            num += w * float(np.sum(dg[n, : n + 1] * (g[n, : n + 1] - g_ref[n, : n + 1]))
+                             + np.sum(dh[n, : n + 1] * (h[n, : n + 1] - h_ref[n, : n + 1])))
+            den += w * float(np.sum(dg[n, : n + 1] ** 2) + np.sum(dh[n, : n + 1] ** 2))
+    if den <= 0.0:
+        return 0.0, 0.0
+    return float(num / den), 1.0 / math.sqrt(den)
+
+
+def forecast_rotation_rad(model: str, dt_yr: float, n_min: int = 1, n_max: int = 10) -> tuple[float, float]:
+    """:func:`fit_rotation_rad` of generation ``model``'s forecast ``dt_yr`` years after its newest main
+    field against :data:`REFERENCE_GENERATION` at that date, with the model's own σ
+    (:func:`coefficient_sigma_nT`): ψ rotates the reference onto the forecast, so ψ > 0 means the
+    forecast lies east of the field (it predicted too little westward drift).  ψ well outside ±σ_ψ
+    means an error coherent across coefficients, which independent ones are not."""
+    from hil.geomag.shc import load_generation
+
+    t = newest_main_field_epoch(model) + float(dt_yr)
+    g1, h1 = load_generation(model).coefficients(t, max_extrapolation_yr=math.inf)
+    g2, h2 = load_generation(REFERENCE_GENERATION).coefficients(t)
+    return fit_rotation_rad(g1, h1, g2, h2, coefficient_sigma_nT(model, t), n_min, n_max)
