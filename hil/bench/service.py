@@ -123,6 +123,11 @@ def _frames_of_samples(rec_dir: Path, n_samples: int) -> list[tuple[float, Any]]
     return out
 
 
+def _lost_nothing(step: dict[str, Any]) -> bool:
+    """A throughput step that ran and lost no frame."""
+    return not step.get("error") and step.get("frames_lost") == 0
+
+
 def _service_step(rec_dir: Path, work: Path, tag: str, frames: Sequence[tuple[float, Any]], rate_fps: float,
                   *, measure_latency: bool, start_timeout_s: float = 90.0) -> dict[str, Any]:
     """One fresh service, the frames sent at ``rate_fps`` mean frames/s; counts and (optionally) latency."""
@@ -252,9 +257,9 @@ def service_bench(rec_dir: str | Path, work_dir: str | Path, *, rates_fps: Seque
             if progress is not None:
                 progress.write(f"hil bench: service step {r:g} frames/s: sent {st.get('frames_sent')}, "
                                f"lost {st.get('frames_lost')}\n")
-            if st.get("error") or st.get("frames_lost", 1) != 0:
+            if not _lost_nothing(st):
                 break
-        kept = [s for s in steps if not s.get("error") and s.get("frames_lost") == 0]
+        kept = [s for s in steps if _lost_nothing(s)]
         if whole and kept:
             rate = max(float(s["target_frames_per_s"]) for s in kept)
             st = _service_step(d, work, "whole", _frames_of_samples(d, 10**9), rate, measure_latency=False)
@@ -274,7 +279,7 @@ def service_figures(steps: Sequence[dict[str, Any]], lat_step: dict[str, Any]) -
     ``service_frames_per_s`` of the ``whole`` step when there is one and it lost nothing (else none,
     and ``service_error`` says why), of the best ramp step with zero loss without one."""
     steps = list(steps)
-    ok = [s for s in steps if not s.get("error") and s.get("frames_lost") == 0]
+    ok = [s for s in steps if _lost_nothing(s)]
     out: dict[str, Any] = {"service_steps": steps, "service_latency_step": lat_step}
     whole_step = next((s for s in steps if s.get("step") == "whole"), None)
     ramp_ok = [s for s in ok if s is not whole_step]

@@ -320,17 +320,18 @@ def fit_rotation_rad(g: FloatArray, h: FloatArray, g_ref: FloatArray, h_ref: Flo
     Weighted least squares along :func:`rotation_derivative` d of the reference, weights σ_n⁻²:
     ψ = dᵀ Σ⁻¹ e / dᵀ Σ⁻¹ d, σ_ψ = (dᵀ Σ⁻¹ d)^(−1/2) (:func:`rotation_sigma_rad` for those degrees)."""
     top = min(int(n_max), g.shape[0] - 1, g_ref.shape[0] - 1, int(np.asarray(sigma_by_degree_nT).size) - 1)
-    dg, dh = rotation_derivative(g_ref, h_ref, int(n_min))
-    num = den = 0.0
-    for n in range(max(int(n_min), 1), top + 1):
-        if sigma_by_degree_nT[n] > 0.0:
-            w = 1.0 / float(sigma_by_degree_nT[n]) ** 2
-            num += w * float(np.sum(dg[n, : n + 1] * (g[n, : n + 1] - g_ref[n, : n + 1]))
-                             + np.sum(dh[n, : n + 1] * (h[n, : n + 1] - h_ref[n, : n + 1])))
-            den += w * float(np.sum(dg[n, : n + 1] ** 2) + np.sum(dh[n, : n + 1] ** 2))
-    if den <= 0.0:
+    k = top + 1
+    s_psi = rotation_sigma_rad(g_ref[:k, :k], h_ref[:k, :k], np.asarray(sigma_by_degree_nT)[:k], int(n_min))
+    if s_psi <= 0.0:
         return 0.0, 0.0
-    return float(num / den), 1.0 / math.sqrt(den)
+    dg, dh = rotation_derivative(g_ref, h_ref, int(n_min))
+    num = 0.0  # dᵀ Σ⁻¹ e
+    for n in range(max(int(n_min), 1), k):
+        if sigma_by_degree_nT[n] > 0.0:
+            e_dot_d = float(np.sum(dg[n, : n + 1] * (g[n, : n + 1] - g_ref[n, : n + 1]))
+                            + np.sum(dh[n, : n + 1] * (h[n, : n + 1] - h_ref[n, : n + 1])))
+            num += e_dot_d / sigma_by_degree_nT[n] ** 2
+    return float(num) * s_psi**2, s_psi
 
 
 def forecast_rotation_rad(model: str, dt_yr: float, n_min: int = 1, n_max: int = 10) -> tuple[float, float]:
