@@ -6,7 +6,9 @@
 Every item is one call ``fn(item)`` in a worker process; the results come back in the order of
 ``items`` whatever order they finish in, so a campaign's numbers do not depend on where or in which
 order its jobs ran.  ``jobs = 1`` without a scheduler runs the items in this process, one after the
-other.  A progress line per finished job goes to stderr.
+other.  A progress line per finished job goes to stderr.  Each job starts with what its process holds
+so far frozen out of the garbage collector's scans (:func:`gc.freeze`): results do not change, and a
+job's collections cost what its own objects cost.
 
 A cluster on other machines (the same project installed on each, the same version)::
 
@@ -20,6 +22,8 @@ BLAS thread each.
 
 from __future__ import annotations
 
+import functools
+import gc
 import os
 import sys
 import time
@@ -47,6 +51,15 @@ def worker_name() -> str:
         import socket
 
         return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def _frozen_call(fn: Callable[[T], R], item: T) -> R:
+    """``fn(item)`` after moving the objects the worker holds so far (its modules, the compiled kernels'
+    dispatchers, caches) into the collector's permanent generation: the job's garbage collections then
+    scan the job's own objects only.  What is left unreachable is collected first."""
+    gc.collect()
+    gc.freeze()
+    return fn(item)
 
 
 def _note(label: str, text: str) -> None:
@@ -84,7 +97,7 @@ def run_campaign(fn: Callable[[T], R], items: Sequence[T], *, jobs: int | None =
     if scheduler is None and (jobs == 1 or n <= 1):
         try:
             for k, item in enumerate(items, 1):
-                out[k - 1] = fn(item)
+                out[k - 1] = _frozen_call(fn, item)
                 progress(k, k - 1)
         except KeyboardInterrupt:
             _note(label, f"interrupted: {sum(r is not None for r in out)}/{n} jobs done")
@@ -106,7 +119,7 @@ def run_campaign(fn: Callable[[T], R], items: Sequence[T], *, jobs: int | None =
         where = f"the cluster at {scheduler}"
     _note(label, f"{n} jobs on {where}")
     try:
-        futures = client.map(fn, list(items), pure=False)
+        futures = client.map(functools.partial(_frozen_call, fn), list(items), pure=False)
         index = {f.key: i for i, f in enumerate(futures)}
         try:
             for k, fut in enumerate(as_completed(futures), 1):

@@ -27,6 +27,7 @@ A progress line goes to stderr (samples/s, ETA) unless ``--quiet``; the summary 
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import math
 import sys
@@ -151,6 +152,8 @@ def estimate(rec_dir: str | Path, *, scenario_path: str | Path | None = None,
         truth=truth_file if truth and truth_file.is_file() else None, collect_errors=True,
         after=[make_progress_sink(count_frames(frames) // 5, progress)] if progress is not None else [])
     pipe = Pipeline(bundle, scenario, out.sinks, rx_is_mission_time=True)
+    gc.collect()  # what the process holds by now (modules, kernels, the filter) is left out of the
+    gc.freeze()   # collector's scans during the run: its collections cost what the run's objects cost
     try:
         summary = pipe.run(iter_frames(frames))
     except BaseException:  # Ctrl-C or a bad line in frames.log: still finish the MCAP and the .rrd

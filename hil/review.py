@@ -221,18 +221,18 @@ def stats_of_topics(topics: dict[str, list[dict[str, Any]]],
 
 class ReviewSink(Sink):
     """A pipeline sink that keeps, in memory, the messages of :data:`REVIEW_TOPICS` exactly as a run's
-    MCAP holds them (each record through its :mod:`hil.io.schemas` message and JSON encoding, decoded
-    again), so that :func:`stats_of_topics` of :attr:`topics` equals :func:`review_stats` of that MCAP
-    without writing or reading a file.  Put it among the sinks the truth sink feeds
-    (:func:`hil.estimate.estimate` ``extra_sinks``)."""
+    MCAP holds them (each record as its :mod:`hil.io.schemas` message's JSON values,
+    :func:`~hil.io.schemas.json_values`), so that :func:`stats_of_topics` of :attr:`topics` equals
+    :func:`review_stats` of that MCAP without writing or reading a file.  Put it among the sinks the
+    truth sink feeds (:func:`hil.estimate.estimate` ``extra_sinks``)."""
 
     def __init__(self) -> None:
         self.topics: dict[str, list[dict[str, Any]]] = {}
 
     def _keep(self, topic: str, message: tuple[int, dict[str, Any]]) -> None:
-        from hil.io.schemas import decode_json, encode_json
+        from hil.io.schemas import json_values
 
-        self.topics.setdefault(topic, []).append(decode_json(encode_json(message[1])))
+        self.topics.setdefault(topic, []).append(json_values(message[1]))
 
     def on_reject(self, rec: Any) -> None:
         from hil.io import schemas

@@ -31,7 +31,7 @@ import pytest
 from hil.errors import ConfigError, EstimationError
 from hil.estimation.ekf import ExtendedKalmanFilter
 from hil.estimation.field_measurement import ScalarBiasFieldModel, ScalarFieldModel, VectorFieldModel
-from hil.estimation.orbit_process import EnvironmentCache, OrbitProcessModel, rk4_substeps
+from hil.estimation.orbit_process import EnvironmentCache, GeometryMemo, OrbitProcessModel, rk4_substeps
 from hil.estimation.state_layout import StateLayout
 from hil.estimation.ukf import FilterState, UnscentedKalmanFilter
 from hil.geomag.igrf import IGRFModel
@@ -64,7 +64,7 @@ def igrf() -> IGRFModel:
 def test_cache_lookups_equal_the_environment_bit_for_bit(env: Environment) -> None:
     """Fresh and non-fresh lookups, overlapping requests and period-ahead chunks all give the values of
     ``Environment.at`` at each time's µs key; a non-fresh lookup evaluates only the absent times."""
-    c = EnvironmentCache(env)
+    c = EnvironmentCache(env, memo=GeometryMemo())  # its own memo: the counts below are this test's
     a = 100.0 + 3.0 * np.arange(9)
     first = c.lookup(a, period_s=12.0)
     n0 = c.n_evaluated
@@ -80,7 +80,7 @@ def test_cache_lookups_equal_the_environment_bit_for_bit(env: Environment) -> No
     assert c.n_evaluated - n0 == 5
     assert np.array_equal(again.m_j2000_to_itrf, got.m_j2000_to_itrf)
     assert np.array_equal(again.decimal_year, got.decimal_year)
-    small = EnvironmentCache(env, chunk_intervals=1, max_entries=6)
+    small = EnvironmentCache(env, chunk_intervals=1, max_entries=6, memo=None)
     small.lookup(a[:4])
     c_new = np.array([a[0], 7000.5, 7002.5, 7004.5])  # a[0]'s chunk is dropped for the new times
     got = small.lookup(c_new, fresh=False)
@@ -88,6 +88,35 @@ def test_cache_lookups_equal_the_environment_bit_for_bit(env: Environment) -> No
     assert np.array_equal(got.m_j2000_to_itrf, env.at(np.rint(c_new * 1e6) / 1e6).m_j2000_to_itrf)
     keys = EnvironmentCache.keys(np.array([0.0000005, 0.0000015, -2.5e-7, 1.2345675]))
     assert keys.tolist() == [EnvironmentCache.key(x) for x in (0.0000005, 0.0000015, -2.5e-7, 1.2345675)]
+
+
+def test_geometry_memo_serves_another_cache_the_same_values(env: Environment) -> None:
+    """A second cache of the same environment asking for the same times evaluates nothing and gets the
+    same bits, read-only; another epoch is another environment; the memo keeps to its byte budget."""
+    memo = GeometryMemo()
+    t = 60.0 + 6.0 * np.arange(40)
+    first = EnvironmentCache(env, memo=memo)
+    a = first.lookup(t, period_s=30.0)
+    second = EnvironmentCache(Environment(Timescale(PAPER_EOP_2000).from_iso(EPOCH)), memo=memo)
+    b = second.lookup(t, period_s=30.0)
+    assert first.n_evaluated > 0 and second.n_evaluated == 0 and memo.hits == 1
+    for x, y in ((a.m_j2000_to_itrf, b.m_j2000_to_itrf), (a.sun_j2000_m, b.sun_j2000_m),
+                 (a.moon_j2000_m, b.moon_j2000_m), (a.decimal_year, b.decimal_year)):
+        assert np.array_equal(x, y)
+    want = env.at(np.rint(t * 1e6) / 1e6)
+    assert np.array_equal(b.m_j2000_to_itrf, want.m_j2000_to_itrf)
+    held = next(iter(memo._d.values()))
+    assert not any(arr.flags.writeable for arr in held)
+    next_day = Environment(Timescale(PAPER_EOP_2000).from_iso("2000-01-02T12:00:00Z"))
+    other = EnvironmentCache(next_day, memo=memo)
+    c = other.lookup(t, period_s=30.0)
+    assert other.n_evaluated > 0 and not np.array_equal(c.m_j2000_to_itrf, b.m_j2000_to_itrf)
+    chunk_bytes = sum(arr.nbytes for arr in held)
+    tight = GeometryMemo(max_bytes=chunk_bytes)
+    for day in ("2000-01-03T12:00:00Z", "2000-01-04T12:00:00Z"):
+        EnvironmentCache(Environment(Timescale(PAPER_EOP_2000).from_iso(day)), memo=tight).lookup(
+            t, period_s=30.0)
+    assert len(tight._d) == 1 and tight._bytes <= tight.max_bytes  # the older chunk dropped
 
 
 def _state(alt_km: float, layout: StateLayout, e: float = 0.001, bstar: float = 0.04) -> np.ndarray:

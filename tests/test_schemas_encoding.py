@@ -51,3 +51,42 @@ def test_decode_json_reads_what_encode_json_wrote_and_old_nan_literals() -> None
     old = json.dumps({"nis": math.nan, "hi": math.inf, "v": 0.1})
     back = decode_json(old)
     assert math.isnan(back["nis"]) and back["hi"] == math.inf and back["v"] == 0.1
+
+
+def _identical(a: object, b: object) -> bool:
+    """Equal JSON values of equal types, floats to the bit (so −0.0 is not 0.0)."""
+    if type(a) is not type(b):
+        return False
+    if isinstance(a, float):
+        assert isinstance(b, float)
+        return a == b and math.copysign(1.0, a) == math.copysign(1.0, b)
+    if isinstance(a, dict):
+        assert isinstance(b, dict)
+        return a.keys() == b.keys() and all(_identical(a[k], b[k]) for k in a)
+    if isinstance(a, list):
+        assert isinstance(b, list)
+        return len(a) == len(b) and all(_identical(x, y) for x, y in zip(a, b, strict=True))
+    return a == b
+
+
+def test_json_values_are_the_round_trips_values() -> None:
+    """``json_values(m)`` builds what ``decode_json(encode_json(m))`` gives: NaN and ±inf as None, tuples
+    as lists, numpy values, float32 arrays (encoded at float32 precision), integer keys, big integers."""
+    from hil.io.schemas import decode_json, json_values
+
+    rng = np.random.default_rng(11)
+    floats = (rng.standard_normal(50) * 10.0 ** rng.integers(-300, 300, 50)).tolist()
+    msgs = [
+        {"t": 1.5, "nan": math.nan, "inf": -math.inf, "z": -0.0, "x": floats, "tup": (1.0, math.nan, "a"),
+         "nested": {"k": [{"a": math.inf}, None, True, 3]}, "s": "σ", "b": False, "n": -(2**63),
+         "f64": np.float64(math.nan), "f64b": np.float64(0.1), "i64": np.int64(5), "bool_": np.bool_(True),
+         "a32": np.array([0.1, 1e-3], dtype=np.float32), "a64": np.array([[1.0, math.nan]]),
+         "big": 2**64 - 1},
+        {1: "integer key", "x": 2.0},
+        [math.nan, (2.0, [math.inf])],
+        math.nan, 7, "x", None,
+    ]
+    for m in msgs:
+        assert _identical(json_values(m), decode_json(encode_json(m))), m
+    with pytest.raises(TypeError):  # beyond 64 bits: the encoder's error, as the round trip's
+        json_values({"n": 2**64})

@@ -81,7 +81,8 @@ Hairer, Nørsett & Wanner (1993) §II.1; Roh, Park & Choi (2007) §II.A.
 from __future__ import annotations
 
 import math
-from collections import deque
+import threading
+from collections import OrderedDict, deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -101,6 +102,8 @@ from hil.physics.time import Time
 __all__ = [
     "DEFAULT_STEP_S",
     "EnvironmentCache",
+    "GEOMETRY_MEMO",
+    "GeometryMemo",
     "OrbitProcessModel",
     "StageEnvironment",
     "rk4_substeps",
@@ -112,6 +115,8 @@ FloatArray = NDArray[np.float64]
 DEFAULT_STEP_S = 6.0
 #: Key resolution of the environment cache: times are keyed in integer microseconds.
 _KEY_PER_S = 1e6
+#: Bytes of evaluated geometry kept for the whole process (:class:`GeometryMemo`).
+GEOMETRY_MEMO_BYTES = 256 * 2**20
 
 
 def rk4_substeps(t0_s: float, t1_s: float, step_s: float) -> tuple[int, float]:
@@ -134,6 +139,71 @@ def rk4_substeps(t0_s: float, t1_s: float, step_s: float) -> tuple[int, float]:
 # --------------------------------------------------------------------------------------------------
 
 
+Geometry = tuple[FloatArray, FloatArray, FloatArray, FloatArray]
+
+
+class GeometryMemo:
+    """Evaluated chunks of :class:`EnvironmentCache`, kept for the whole process (least recently used
+    dropped beyond ``max_bytes``).
+
+    A chunk is keyed by its environment (the epoch, the timescale's Earth orientation, the ephemeris and
+    the orientation model) and the exact µs keys it holds, in order.  The geometry depends on those
+    alone, so a hit returns the very values an evaluation would: runs of one recording in one process
+    (``hil paper``, ``hil sweep``) evaluate it once.  The arrays are read-only.  Thread-safe.
+    """
+
+    def __init__(self, max_bytes: int = GEOMETRY_MEMO_BYTES) -> None:
+        self.max_bytes = int(max_bytes)
+        self._d: OrderedDict[tuple[object, bytes], Geometry] = OrderedDict()
+        self._bytes = 0
+        self._lock = threading.Lock()
+        self.hits = 0  #: lookups served (for diagnostics)
+        self.misses = 0
+
+    @staticmethod
+    def signature(env: Environment) -> tuple[object, ...]:
+        """What an environment's geometry depends on besides the time (the timescale is made from its
+        Earth orientation alone: a frozen value compares by value, any other by identity)."""
+        ep = env.epoch
+        return (type(ep.ts).__name__, ep.ts.eop, float(np.asarray(ep.tt_jd1).reshape(-1)[0]),
+                float(np.asarray(ep.tt_jd2).reshape(-1)[0]), env.third_body, env.orientation)
+
+    def get(self, key: tuple[object, bytes]) -> Geometry | None:
+        with self._lock:
+            hit = self._d.get(key)
+            if hit is None:
+                self.misses += 1
+                return None
+            self._d.move_to_end(key)
+            self.hits += 1
+            return hit
+
+    def put(self, key: tuple[object, bytes], value: Geometry) -> None:
+        size = sum(a.nbytes for a in value)
+        if size > self.max_bytes:
+            return
+        for a in value:
+            a.setflags(write=False)
+        with self._lock:
+            old = self._d.pop(key, None)
+            if old is not None:
+                self._bytes -= sum(a.nbytes for a in old)
+            self._d[key] = value
+            self._bytes += size
+            while self._bytes > self.max_bytes:
+                _, dropped = self._d.popitem(last=False)
+                self._bytes -= sum(a.nbytes for a in dropped)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._d.clear()
+            self._bytes = 0
+
+
+#: The process's :class:`GeometryMemo` (every :class:`EnvironmentCache` uses it unless given another).
+GEOMETRY_MEMO = GeometryMemo()
+
+
 @dataclass(frozen=True, slots=True)
 class StageEnvironment:
     """Geometry at K instants: ``m_j2000_to_itrf`` (K, 3, 3), ``sun_j2000_m``/``moon_j2000_m`` (K, 3) m,
@@ -153,10 +223,13 @@ class EnvironmentCache:
     (the same pattern one, two, … intervals later), in one call of ``Environment.at`` on the array.
     Entries are keyed by ``round(t · 1e6)`` (µs); the oldest chunks are dropped beyond
     ``max_entries``.  One cache can serve the process and the measurement models of one filter
-    (they then share the stage time that is also the sample time).  State is per instance only.
+    (they then share the stage time that is also the sample time).  The index is per instance; an
+    evaluated chunk is also kept in ``memo`` (:data:`GEOMETRY_MEMO`; None: no memo), where another
+    cache of the same environment asking for the same keys finds it.
     """
 
-    def __init__(self, env: Environment, chunk_intervals: int = 100, max_entries: int = 50_000) -> None:
+    def __init__(self, env: Environment, chunk_intervals: int = 100, max_entries: int = 50_000,
+                 memo: GeometryMemo | None = GEOMETRY_MEMO) -> None:
         if chunk_intervals < 1 or max_entries < 1:
             raise ConfigError("EnvironmentCache: chunk_intervals and max_entries must be ≥ 1")
         self.env = env
@@ -166,7 +239,9 @@ class EnvironmentCache:
         self._chunks: dict[int, tuple[FloatArray, FloatArray, FloatArray, FloatArray]] = {}
         self._order: deque[tuple[int, list[int]]] = deque()
         self._next_id = 0
-        self.n_evaluated = 0  #: times evaluated so far (for diagnostics)
+        self.n_evaluated = 0  #: times this cache evaluated so far (not those the memo held; diagnostics)
+        self.memo = memo
+        self._signature = GeometryMemo.signature(env) if memo is not None else ()
 
     @property
     def epoch(self) -> Time:
@@ -199,26 +274,37 @@ class EnvironmentCache:
             return
         # Evaluate at the key's own time (not the first caller's float): the geometry then depends on
         # the time alone, never on the history of requests, so a resumed run is bit-identical.
-        tt = np.array(ks, dtype=np.float64) / _KEY_PER_S
-        time = self.env.epoch.plus_seconds(tt)
-        m_all, sun_all, moon_all = self.env.geometry(time)
-        dy = np.asarray(time.decimal_year_utc, dtype=np.float64).reshape(-1)
+        memo = self.memo
+        if memo is None:
+            got = self._evaluate(ks)
+        else:
+            mkey = (self._signature, np.array(ks, dtype=np.int64).tobytes())
+            hit = memo.get(mkey)
+            got = self._evaluate(ks) if hit is None else hit
+            if hit is None:
+                memo.put(mkey, got)
         cid = self._next_id
         self._next_id += 1
-        m = np.ascontiguousarray(m_all.reshape(-1, 3, 3))
-        sun = np.ascontiguousarray(sun_all.reshape(-1, 3))
-        moon = np.ascontiguousarray(moon_all.reshape(-1, 3))
-        self._chunks[cid] = (m, sun, moon, dy)
+        self._chunks[cid] = got
         for row, k in enumerate(ks):
             index[k] = (cid, row)
         self._order.append((cid, ks))
-        self.n_evaluated += len(ks)
         while len(index) > self.max_entries and len(self._order) > 1:
             old, old_keys = self._order.popleft()
             for k in old_keys:
                 if index.get(k, (-1, -1))[0] == old:
                     del index[k]
             del self._chunks[old]
+
+    def _evaluate(self, ks: list[int]) -> Geometry:
+        """``(M (K, 3, 3), sun (K, 3), moon (K, 3), decimal year (K,))`` at the keys ``ks`` (µs)."""
+        tt = np.array(ks, dtype=np.float64) / _KEY_PER_S
+        time = self.env.epoch.plus_seconds(tt)
+        m_all, sun_all, moon_all = self.env.geometry(time)
+        self.n_evaluated += len(ks)
+        dy = np.array(time.decimal_year_utc, dtype=np.float64).reshape(-1)
+        return (np.ascontiguousarray(m_all.reshape(-1, 3, 3)), np.ascontiguousarray(sun_all.reshape(-1, 3)),
+                np.ascontiguousarray(moon_all.reshape(-1, 3)), dy)
 
     def lookup(self, t_s: ArrayLike, period_s: float | None = None, *,
                fresh: bool = True) -> StageEnvironment:

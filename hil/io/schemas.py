@@ -48,6 +48,7 @@ __all__ = [
     "frame_message",
     "health_message",
     "iso_utc",
+    "json_values",
     "reject_message",
     "residual_message",
     "sample_message",
@@ -246,6 +247,43 @@ def encode_json(msg: dict[str, Any]) -> bytes:
     values read back are those of the standard library's encoding); NaN and ±inf become ``null``, as
     JSON has no NaN.  A float64 array is encoded as the list of its values, row-major nesting kept."""
     return orjson.dumps(msg, default=_default, option=_OPTIONS)
+
+
+#: The integers orjson encodes (64-bit, signed or unsigned); beyond them :func:`encode_json` raises.
+_INT_MIN, _INT_MAX = -(2**63), 2**64 - 1
+
+
+def json_values(msg: Any) -> Any:
+    """``decode_json(encode_json(msg))`` without the bytes: the same JSON values (dicts, lists, str,
+    int, float, bool, None; non-finite floats as ``None``, tuples as lists) built directly.
+
+    Plain Python values and float64 scalars are converted here; anything else (numpy arrays, other
+    numpy scalars, non-string keys, integers beyond 64 bits) goes through the encoder and back, so
+    the result is always the round trip's."""
+    t = type(msg)
+    if t is dict:
+        out = {}
+        for k, v in msg.items():
+            if type(k) is not str:
+                return decode_json(encode_json(msg))
+            tv = type(v)
+            if tv is float:
+                out[k] = v if v - v == 0.0 else None  # v − v is NaN for NaN and ±inf
+            elif tv is str or tv is bool or v is None:
+                out[k] = v
+            else:
+                out[k] = json_values(v)
+        return out
+    if t is list or t is tuple:
+        return [(v if v - v == 0.0 else None) if type(v) is float else json_values(v) for v in msg]
+    if t is float or t is np.float64:
+        v = float(msg)
+        return v if v - v == 0.0 else None
+    if t is str or t is bool or msg is None:
+        return msg
+    if t is int:
+        return msg if _INT_MIN <= msg <= _INT_MAX else decode_json(encode_json(msg))
+    return decode_json(encode_json(msg))
 
 
 def decode_json(data: bytes | str) -> Any:

@@ -6,6 +6,7 @@ resume).
 from __future__ import annotations
 
 import asyncio
+import gc
 import math
 import signal
 import sys
@@ -584,6 +585,8 @@ class Service:
                 self.pipe.close()
                 raise
             self.say(f"ready ({self._describe()}; warm-up {self._warm_s:.2f} s)")
+            gc.collect()  # the set-up's objects out of the collector's scans while serving
+            gc.freeze()
             self._t_status = time.monotonic()
             hk = asyncio.create_task(self._housekeeping())
             try:
