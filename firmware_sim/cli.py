@@ -1,6 +1,6 @@
 """The ``firmware-sim`` command line: generate, play, import::
 
-    firmware-sim generate SCENARIO.toml --out DIR [--faults SPEC] [--quiet]
+    firmware-sim generate SCENARIO.toml --out DIR [--faults SPEC] [--truth-cache DIR] [--quiet]
     firmware-sim play DIR/frames.log [--interface I] [--channel C] [--speed X] [--start-offset S]
                       [--decimate K] [--faults SPEC] [--quiet]
     firmware-sim import DATA.csv --out DIR [--name NAME] [--quiet]
@@ -46,6 +46,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("scenario", type=Path, help="scenario TOML file")
     g.add_argument("--out", type=Path, required=True, help="recording directory to write")
     g.add_argument("--faults", default=None, help=FAULTS_HELP)
+    g.add_argument("--truth-cache", type=Path, default=None, metavar="DIR",
+                   help="a directory of propagated truth orbits shared by the recordings of one campaign: "
+                        "a scenario that differs from an earlier one only in [sensor] reuses its orbit "
+                        "(the same recording, bit for bit); remove the directory after the campaign")
     g.add_argument("--quiet", action="store_true", help="no progress on stderr")
     pl = sub.add_parser("play", help="paced replay of a frames.log onto a CAN bus")
     pl.add_argument("log", type=Path, help="candump -L file (DIR/frames.log)")
@@ -118,7 +122,7 @@ def run(args: argparse.Namespace) -> int:
     if args.command == "generate":
         from firmware_sim.generate import generate
 
-        generate(args.scenario, args.out, faults=args.faults, quiet=args.quiet)
+        generate(args.scenario, args.out, faults=args.faults, quiet=args.quiet, truth_cache=args.truth_cache)
         return 0
     if args.command == "play":
         return _play(args)

@@ -36,7 +36,7 @@ from numpy.typing import ArrayLike, NDArray
 from firmware_sim.faults import FaultInjector, FaultSpec
 from firmware_sim.fields import TruthField
 from firmware_sim.sensor import simulate_sensor, to_mag_samples
-from firmware_sim.truth import TRUTH_ATOL_M, propagate_truth
+from firmware_sim.truth import TRUTH_ATOL_M, propagate_truth, propagate_truth_cached
 from hil.can.candump import DEFAULT_CHANNEL, write_log
 from hil.can.codec import (
     DBC_PATH,
@@ -196,7 +196,8 @@ def _truth_models_entry(scenario: Scenario, arc_model: Any, n_rhs: int) -> dict[
 
 
 def generate(scenario_path: str | Path, out_dir: str | Path, *, faults: str | FaultSpec | None = None,
-             quiet: bool = False, stream: TextIO | None = None) -> GenerateResult:
+             quiet: bool = False, stream: TextIO | None = None,
+             truth_cache: str | Path | None = None) -> GenerateResult:
     """Make a recording from a scenario file (module docstring).
 
     Args:
@@ -204,6 +205,9 @@ def generate(scenario_path: str | Path, out_dir: str | Path, *, faults: str | Fa
         out_dir: the recording directory (created; existing files are overwritten).
         faults: a fault spec (:meth:`firmware_sim.faults.FaultSpec.parse` string) or None.
         quiet: no progress on ``stream`` (stderr).
+        truth_cache: a directory of propagated truth orbits shared by the recordings of one campaign
+            (:func:`firmware_sim.truth.propagate_truth_cached`): recordings that differ only in the
+            sensor integrate their orbit once.  The same recording either way.
 
     Raises:
         hil.errors.ConfigError: a bad scenario or fault spec.
@@ -220,7 +224,10 @@ def generate(scenario_path: str | Path, out_dir: str | Path, *, faults: str | Fa
     spec = faults if isinstance(faults, FaultSpec) or faults is None else FaultSpec.parse(faults)
     _note(quiet, stream,
           f"generate {scenario.name}: {scenario.duration_h:g} h at {scenario.sample_interval_s:g} s")
-    arc = propagate_truth(scenario, quiet=quiet, stream=stream)
+    if truth_cache is None:
+        arc, cached = propagate_truth(scenario, quiet=quiet, stream=stream), False
+    else:
+        arc, cached = propagate_truth_cached(scenario, truth_cache, quiet=quiet, stream=stream)
     times = arc.times
     m = arc.m_j2000_to_itrf()
     r_itrf = np.einsum("kij,kj->ki", m, arc.r_j2000_m)
@@ -260,5 +267,6 @@ def generate(scenario_path: str | Path, out_dir: str | Path, *, faults: str | Fa
                                     spec)
     total = _time.perf_counter() - t_start
     _note(quiet, stream, f"wrote {out_dir}: {len(samples)} samples, {n_frames} frames; "
-                         f"truth {arc.wall_time_s:.1f} s ({arc.n_rhs} RHS), total {total:.1f} s")
+                         f"truth {'from the cache' if cached else f'{arc.wall_time_s:.1f} s'} "
+                         f"({arc.n_rhs} RHS), total {total:.1f} s")
     return GenerateResult(Path(out_dir), len(samples), n_frames, man, arc.wall_time_s, total)

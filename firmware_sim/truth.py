@@ -39,11 +39,15 @@ the 48 h wall time.
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
+import os
 import sys
 import time as _time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, TextIO
 
 import numpy as np
@@ -71,6 +75,8 @@ __all__ = [
     "initial_state_j2000",
     "sample_times_s",
     "propagate_truth",
+    "propagate_truth_cached",
+    "truth_key",
     "TRUTH_ATOL_M",
     "ENV_GRID_STEP_S",
 ]
@@ -336,3 +342,44 @@ def propagate_truth(scenario: Scenario, t_eval_s: ArrayLike | None = None, *, qu
         printer.finish()
     return TruthArc(epoch, t_eval, np.ascontiguousarray(y[:, :3]), np.ascontiguousarray(y[:, 3:]), fm,
                     calls[0], wall)
+
+
+# --------------------------------------------------------------------------------------------------
+# a directory of propagated arcs
+# --------------------------------------------------------------------------------------------------
+
+
+def truth_key(scenario: Scenario) -> str:
+    """What the truth orbit depends on, hashed (16 hex digits): the scenario without its name, sensor
+    and filter sections (the epoch, arc, cadence, orbit, spacecraft and ``[truth]``).  Scenarios that
+    differ only in the sensor (its noise, bias, seed) have the same truth orbit."""
+    d = scenario.to_dict()
+    for k in ("name", "sensor", "filter"):
+        d.pop(k, None)
+    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def propagate_truth_cached(scenario: Scenario, cache_dir: str | Path, *, quiet: bool = True,
+                           stream: TextIO | None = None) -> tuple[TruthArc, bool]:
+    """:func:`propagate_truth` of ``scenario`` at its sample times, kept in ``cache_dir`` under
+    :func:`truth_key`: ``(arc, from_cache)``.
+
+    A hit returns the stored float64 arrays, so a recording made from it is the one the integration
+    would give, bit for bit.  The directory belongs to one campaign of one version of the code (the
+    key does not hold the code's version): its owner removes it.  A file is written under a temporary
+    name and renamed, so concurrent generators never read a partial one."""
+    d = Path(cache_dir)
+    path = d / f"truth-{truth_key(scenario)}.npz"
+    if path.is_file():
+        with np.load(path) as z:
+            t_s, r, v = z["t_s"], z["r_j2000_m"], z["v_j2000_m_s"]
+            n_rhs, wall = int(z["n_rhs"]), float(z["wall_time_s"])
+        epoch = truth_timescale().from_iso(scenario.epoch_utc)
+        return TruthArc(epoch, t_s, r, v, truth_models(scenario), n_rhs, wall), True
+    arc = propagate_truth(scenario, quiet=quiet, stream=stream)
+    d.mkdir(parents=True, exist_ok=True)
+    tmp = d / f".{path.stem}.{os.getpid()}.npz"
+    np.savez(tmp, t_s=arc.t_s, r_j2000_m=arc.r_j2000_m, v_j2000_m_s=arc.v_j2000_m_s,
+             n_rhs=np.int64(arc.n_rhs), wall_time_s=np.float64(arc.wall_time_s))
+    os.replace(tmp, path)
+    return arc, False

@@ -68,6 +68,28 @@ def test_two_runs_are_byte_identical_and_another_seed_differs(rec: Path, tmp_pat
     assert (tmp_path / "c" / "truth.csv").read_bytes() == (rec / "truth.csv").read_bytes()  # same orbit
 
 
+def test_a_truth_cache_gives_the_same_recordings(rec: Path, tmp_path: Path) -> None:
+    """With ``--truth-cache`` the first recording integrates its orbit and stores it; one that differs
+    only in the sensor seed reads it back.  Both are byte for byte what generation without it writes;
+    another orbit is another entry."""
+    cache = tmp_path / "cache"
+    seed2 = _short_scenario(tmp_path, seed=2)
+    plain = tmp_path / "plain2"
+    generate(seed2, plain, quiet=True)
+    assert main(["generate", str(_short_scenario(tmp_path)), "--out", str(tmp_path / "a"), "--quiet",
+                 "--truth-cache", str(cache)]) == 0
+    assert len(list(cache.glob("truth-*.npz"))) == 1
+    generate(seed2, tmp_path / "b", quiet=True, truth_cache=cache)
+    assert len(list(cache.glob("truth-*.npz"))) == 1  # the same orbit: read, not integrated again
+    for name in ("frames.log", "truth.csv", "scenario.toml", "manifest.json"):
+        assert (tmp_path / "a" / name).read_bytes() == (rec / name).read_bytes(), name
+        assert (tmp_path / "b" / name).read_bytes() == (plain / name).read_bytes(), name
+    other = tmp_path / "other.toml"
+    other.write_text(re.sub(r"(?m)^inclination_deg = .*$", "inclination_deg = 60.0", seed2.read_text()))
+    generate(other, tmp_path / "c", quiet=True, truth_cache=cache)
+    assert len(list(cache.glob("truth-*.npz"))) == 2
+
+
 def test_layout_manifest_and_hashes(rec: Path, tmp_path: Path) -> None:
     man = json.loads((rec / "manifest.json").read_text())
     for name in ("frames.log", "truth.csv", "scenario.toml"):

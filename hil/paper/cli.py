@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import time
 from pathlib import Path
 from typing import Any
@@ -18,7 +19,7 @@ from hil.errors import ConfigError
 from hil.paper.figures import draw_figures
 from hil.paper.jobs import note, run_job
 from hil.paper.markdown import render_markdown
-from hil.paper.plan import plan_jobs
+from hil.paper.plan import TRUTH_CACHE_DIR, plan_jobs
 from hil.paper.results import build_results, head_commit
 from hil.paper.rows import QUICK_DURATION_H, RAW_RESULTS, REGIME_SETS, TABLES, default_work, select_rows
 
@@ -109,8 +110,13 @@ def run(args: argparse.Namespace) -> int:
         failed = f" FAILED {r['error']}" if r.get("error") else ""
         return f"recording {r.get('key')} seed {r.get('seed')}{failed}"
 
-    done = run_campaign(run_job, jobs, jobs=args.jobs, scheduler=args.scheduler, label="hil paper",
-                        describe=describe)
+    truth_cache = work / TRUTH_CACHE_DIR  # this campaign's truth orbits only (never an older version's)
+    shutil.rmtree(truth_cache, ignore_errors=True)
+    try:
+        done = run_campaign(run_job, jobs, jobs=args.jobs, scheduler=args.scheduler, label="hil paper",
+                            describe=describe)
+    finally:
+        shutil.rmtree(truth_cache, ignore_errors=True)
     results = [r for r in done if r is not None]
     wall = time.perf_counter() - t0
     raw = {"tables": list(args.tables), "rows": args.rows, "seeds": list(args.seeds),

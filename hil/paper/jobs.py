@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from hil.errors import DataError
-from hil.paper.plan import Job, RunSpec
+from hil.paper.plan import TRUTH_CACHE_DIR, Job, RunSpec
 from hil.pipeline.sink import Sink
 
 __all__ = ["TrackSink", "Windows", "note", "run_job", "decimate_recording"]
@@ -80,14 +80,16 @@ def note(text: str) -> None:
     sys.stderr.flush()
 
 
-def _generate(toml_text: str, out_dir: Path) -> float:
-    """``firmware-sim generate`` in a subprocess (hil never imports the truth models); wall time, s."""
+def _generate(toml_text: str, out_dir: Path, truth_cache: Path | None = None) -> float:
+    """``firmware-sim generate`` in a subprocess (hil never imports the truth models), with the
+    campaign's ``truth_cache`` directory when given; wall time, s."""
     out_dir.mkdir(parents=True, exist_ok=True)
     sc_file = out_dir.parent / f"{out_dir.name}.scenario.toml"
     sc_file.write_text(toml_text, encoding="utf-8")
+    cache = [] if truth_cache is None else ["--truth-cache", str(truth_cache)]
     t0 = time.perf_counter()
     proc = subprocess.run([sys.executable, "-m", "firmware_sim.cli", "generate", str(sc_file), "--out",
-                           str(out_dir), "--quiet"], capture_output=True, text=True, check=False)
+                           str(out_dir), *cache, "--quiet"], capture_output=True, text=True, check=False)
     sc_file.unlink(missing_ok=True)
     if proc.returncode != 0:
         raise DataError(f"firmware-sim generate failed ({proc.returncode}): {proc.stderr.strip()[-2000:]}")
@@ -253,7 +255,7 @@ def run_job(job: Job) -> dict[str, Any]:
     made: list[Path] = []
     try:
         if job.source == "generate":
-            out["generate_wall_s"] = _generate(job.gen_toml, rec)
+            out["generate_wall_s"] = _generate(job.gen_toml, rec, work / TRUTH_CACHE_DIR)
             made.append(rec)
         decimated: dict[int, Path] = {}
         for spec in job.runs:

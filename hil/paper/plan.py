@@ -3,6 +3,9 @@ jobs (one recording and the estimation runs made on it).
 
 A recording depends on the truth and sensor sections and the seed only (:func:`recording_key`), so rows
 that differ only in the filter share one; :func:`plan_jobs` groups the runs by recording and seed.
+Recordings that differ only in the sensor (another seed, another noise) share their truth orbit: the
+campaign's generators keep it in the work directory's :data:`TRUTH_CACHE_DIR`
+(``firmware-sim generate --truth-cache``), removed before and after each campaign.
 """
 
 from __future__ import annotations
@@ -26,7 +29,10 @@ from hil.paper.rows import (
     side_runs,
 )
 
-__all__ = ["row_scenario", "recording_key", "RunSpec", "Job", "plan_jobs"]
+__all__ = ["TRUTH_CACHE_DIR", "row_scenario", "recording_key", "RunSpec", "Job", "plan_jobs"]
+
+#: The work directory's directory of propagated truth orbits (``firmware-sim generate --truth-cache``).
+TRUTH_CACHE_DIR = "truth-cache"
 
 
 def row_scenario(path: str | Path, *, seed: int | None = None, field_model: str | None = None,
@@ -127,7 +133,9 @@ def _windows(row: PaperRow, quick: bool, duration_h: float) -> tuple[tuple[str, 
 def plan_jobs(rows: Sequence[PaperRow], seeds: Sequence[int], regimes: Sequence[str], work_dir: str | Path, *,
               quick: bool = False, fig_cases: bool = True, smoother: bool = True,
               literal: bool = True, bound: bool = True) -> list[Job]:
-    """The jobs for ``rows`` × ``seeds`` × ``regimes`` (one job per recording and seed), longest first.
+    """The jobs for ``rows`` × ``seeds`` × ``regimes`` (one job per recording and seed): seed by seed,
+    longest first within a seed, so that the recordings of a later seed find their truth orbit
+    propagated (:data:`TRUTH_CACHE_DIR`).
 
     ``literal``: also run every row that has :attr:`PaperRow.literal` with the paper's own tuning (paper
     regime, every seed; reported beside the row, not judged).  ``bound``: also run every
@@ -161,7 +169,8 @@ def plan_jobs(rows: Sequence[PaperRow], seeds: Sequence[int], regimes: Sequence[
     if mrows:
         mseeds = [MAGSAT_RECORDING_SEED] + [s for s in seeds if s != MAGSAT_RECORDING_SEED]
         jobs += [_magsat_job(mrows, seed, work, quick, dur) for seed in mseeds]
-    jobs.sort(key=lambda j: -j.cost)
+    rank = {seed: i for i, seed in enumerate(dict.fromkeys([MAGSAT_RECORDING_SEED, *seeds]))}
+    jobs.sort(key=lambda j: (rank[j.seed], -j.cost))
     return jobs
 
 
