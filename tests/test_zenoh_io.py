@@ -460,6 +460,23 @@ def test_payload_values_are_the_standard_library_encoding() -> None:
         assert json.dumps(got) == json.dumps(want)
 
 
+def test_state_payload_shares_the_mcap_encoding_byte_for_byte() -> None:
+    """A state's payload is the MCAP message's bytes with ``"pub"`` appended: the bytes of encoding
+    the body with ``"pub"`` as its last key, for a fresh record and for one the MCAP side encoded."""
+    from hil.io import schemas
+
+    for st in (make_state(4, n=33), make_state(5)):
+        pub = {"kind": "state", "spacecraft": "sc-σ", "seq": 9, "t_unix_s": 3.25, "schema": PAYLOAD_SCHEMA}
+        body = schemas.state_message(st, arrays=True)[1]
+        want = schemas.encode_json({**body, "pub": pub})
+        fresh = encode_record(st, kind="state", spacecraft="sc-σ", seq=9, t_pub_unix_s=3.25)
+        assert fresh == want
+        t_ns, mcap_bytes = schemas.encoded_state_message(st)
+        assert mcap_bytes == schemas.encode_json(body) and t_ns == schemas.state_message(st)[0]
+        assert schemas.encoded_state_message(st)[1] is mcap_bytes  # kept: encoded once
+        assert encode_record(st, kind="state", spacecraft="sc-σ", seq=9, t_pub_unix_s=3.25) == want
+
+
 def test_residual_and_health_records_match_their_schemas() -> None:
     import dataclasses
 

@@ -258,8 +258,8 @@ class McapSink(Sink):
         self.write("/estimate/residual", *S.residual_message(rec))
 
     def on_state(self, rec: records.StateRecord) -> None:
-        log_time, msg = S.state_message(rec, arrays=True)
-        self.write("/estimate/state", log_time, msg)
+        log_time, data = S.encoded_state_message(rec)
+        self._write_raw("/estimate/state", log_time, data)
         if self._fox is not None:
             self._position("estimate", rec.t_unix_utc_s, rec.r_j2000_m, log_time, rec.P_rr_m2)
 

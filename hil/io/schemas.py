@@ -28,6 +28,8 @@ import base64
 import datetime as _dt
 import json
 import math
+import threading
+from collections import OrderedDict
 from typing import Any
 
 import numpy as np
@@ -44,6 +46,7 @@ __all__ = [
     "TOPICS",
     "decode_json",
     "encode_json",
+    "encoded_state_message",
     "error_message",
     "frame_message",
     "health_message",
@@ -346,6 +349,32 @@ def state_message(rec: records.StateRecord, *, arrays: bool = False) -> tuple[in
         "n": int(rec.x.shape[0]), "covariance": cov, "sigma_pos_m": rec.sigma_pos_m,
         "sigma_vel_m_s": math.sqrt(max(float(np.trace(rec.P_vv_m2_s2)), 0.0)), "acquisition": rec.acquisition,
         "n_updates": rec.n_updates, "n_rejected": rec.n_rejected, "mode": rec.mode}
+
+
+#: How many of the latest states :func:`encoded_state_message` keeps encoded.
+STATE_JSON_KEEP = 64
+_STATE_JSON: OrderedDict[int, tuple[records.StateRecord, int, bytes]] = OrderedDict()
+_STATE_JSON_LOCK = threading.Lock()
+
+
+def encoded_state_message(rec: records.StateRecord) -> tuple[int, bytes]:
+    """``(log time ns, encode_json(state_message(rec, arrays=True)[1]))``, kept for the latest
+    :data:`STATE_JSON_KEEP` records: the MCAP sink and the zenoh publisher (on its own thread) encode
+    a state's covariance once between them.  A record is found by identity (the record is held, so
+    its id is not reused while kept)."""
+    key = id(rec)
+    with _STATE_JSON_LOCK:
+        hit = _STATE_JSON.get(key)
+    if hit is not None and hit[0] is rec:
+        return hit[1], hit[2]
+    t, msg = state_message(rec, arrays=True)
+    data = encode_json(msg)
+    with _STATE_JSON_LOCK:
+        _STATE_JSON[key] = (rec, t, data)
+        _STATE_JSON.move_to_end(key)
+        while len(_STATE_JSON) > STATE_JSON_KEEP:
+            _STATE_JSON.popitem(last=False)
+    return t, data
 
 
 def residual_message(rec: records.ResidualRecord) -> tuple[int, dict[str, Any]]:

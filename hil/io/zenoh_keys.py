@@ -159,13 +159,17 @@ def encode_record(record: Any, *, kind: str, spacecraft: str, seq: int,
     encoded by the standard library."""
     from hil.io import schemas
 
+    pub = {"kind": kind, "spacecraft": spacecraft, "seq": seq,
+           "t_unix_s": time.time() if t_pub_unix_s is None else t_pub_unix_s, "schema": PAYLOAD_SCHEMA}
     if kind == "state" and not isinstance(record, Mapping):
-        body = schemas.state_message(record, arrays=True)[1]
+        try:  # the MCAP's encoding of the state with "pub" appended as its last member: the same bytes
+            data = schemas.encoded_state_message(record)[1]
+            return data[:-1] + b',"pub":' + schemas.encode_json(pub) + b"}"
+        except TypeError:
+            body = schemas.state_message(record, arrays=True)[1]
     else:
         body = record_to_dict(kind, record)
-    body["pub"] = {"kind": kind, "spacecraft": spacecraft, "seq": seq,
-                   "t_unix_s": time.time() if t_pub_unix_s is None else t_pub_unix_s,
-                   "schema": PAYLOAD_SCHEMA}
+    body["pub"] = pub
     try:
         return schemas.encode_json(body)
     except TypeError:  # a type orjson does not take (e.g. an integer beyond 64 bits): clean and retry
