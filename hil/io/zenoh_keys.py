@@ -177,9 +177,13 @@ def encode_record(record: Any, *, kind: str, spacecraft: str, seq: int,
 
 
 def decode_payload(payload: bytes | bytearray | memoryview | zenoh.ZBytes) -> dict[str, Any]:
-    """Inverse of :func:`encode_record`: a JSON object (raises ``ValueError`` if it is not one)."""
+    """Inverse of :func:`encode_record`: a JSON object (raises ``ValueError`` if it is not one), read by
+    :func:`hil.io.schemas.decode_json` (orjson: the standard library's values, in a fraction of its
+    time for a state's covariance)."""
+    from hil.io.schemas import decode_json
+
     raw = payload.to_bytes() if isinstance(payload, zenoh.ZBytes) else bytes(payload)
-    obj = json.loads(raw)
+    obj = decode_json(raw)
     if not isinstance(obj, dict):
         raise ValueError(f"payload is a JSON {type(obj).__name__}, not an object")
     return obj
