@@ -31,7 +31,13 @@ import pytest
 from hil.errors import ConfigError, EstimationError
 from hil.estimation.ekf import ExtendedKalmanFilter
 from hil.estimation.field_measurement import ScalarBiasFieldModel, ScalarFieldModel, VectorFieldModel
-from hil.estimation.orbit_process import EnvironmentCache, GeometryMemo, OrbitProcessModel, rk4_substeps
+from hil.estimation.orbit_process import (
+    EnvironmentCache,
+    GeometryMemo,
+    OrbitProcessModel,
+    geometry_memo,
+    rk4_substeps,
+)
 from hil.estimation.state_layout import StateLayout
 from hil.estimation.ukf import FilterState, UnscentedKalmanFilter
 from hil.geomag.igrf import IGRFModel
@@ -92,14 +98,22 @@ def test_cache_lookups_equal_the_environment_bit_for_bit(env: Environment) -> No
 
 def test_geometry_memo_serves_another_cache_the_same_values(env: Environment) -> None:
     """A second cache of the same environment asking for the same times evaluates nothing and gets the
-    same bits, read-only; another epoch is another environment; the memo keeps to its byte budget."""
-    memo = GeometryMemo()
+    same bits, read-only; another epoch is another environment; the memo keeps to its byte budget.
+    Caches made inside a ``geometry_memo`` block share its memo, those made outside use none, and the
+    block drops what it kept."""
     t = 60.0 + 6.0 * np.arange(40)
+    assert EnvironmentCache(env).memo is None
+    with geometry_memo() as memo:
+        first = EnvironmentCache(env)
+        a = first.lookup(t, period_s=30.0)
+        second = EnvironmentCache(Environment(Timescale(PAPER_EOP_2000).from_iso(EPOCH)))
+        b = second.lookup(t, period_s=30.0)
+        assert first.memo is memo and second.memo is memo
+    assert EnvironmentCache(env).memo is None and not memo._d
+    assert first.n_evaluated > 0 and second.n_evaluated == 0 and memo.hits == 1
+    memo = GeometryMemo()
     first = EnvironmentCache(env, memo=memo)
     a = first.lookup(t, period_s=30.0)
-    second = EnvironmentCache(Environment(Timescale(PAPER_EOP_2000).from_iso(EPOCH)), memo=memo)
-    b = second.lookup(t, period_s=30.0)
-    assert first.n_evaluated > 0 and second.n_evaluated == 0 and memo.hits == 1
     for x, y in ((a.m_j2000_to_itrf, b.m_j2000_to_itrf), (a.sun_j2000_m, b.sun_j2000_m),
                  (a.moon_j2000_m, b.moon_j2000_m), (a.decimal_year, b.decimal_year)):
         assert np.array_equal(x, y)

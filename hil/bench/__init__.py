@@ -15,9 +15,7 @@ What is measured (all on the shipped recording ``recordings/magsat-1980-02-02``,
   off), built with :func:`hil.estimation.setup.build_filter` as ``ukf`` and as ``ekf``.  One update = what the
   pipeline does per sample: ``predict(t)``, ``measurement.for_sample(q)``, ``update(|b|, t)``.
   Timed over ``N`` consecutive real samples of the recording (default 300) from a freshly built
-  filter, so the environment and IGRF caches are filled inside the timed pass as in a real run
-  (the process-wide geometry memo, :class:`hil.estimation.orbit_process.GeometryMemo`, is emptied
-  before every pass, and before every timed ``hil estimate``);
+  filter, so the environment and IGRF caches are filled inside the timed pass as in a real run;
   the figure is that pass's total / N (amortised mean), the minimum over ``K`` passes (default 3;
   the machine is shared); the per-update median is reported beside it.  A throw-away filter of each
   kind runs first (numba compilation or cache loading, reported as ``warmup_s``).  The figures are

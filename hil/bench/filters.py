@@ -63,11 +63,8 @@ def _time_ours(bundle: Any, samples: Sequence[Any]) -> tuple[float, float, Any]:
     """(mean µs per update over the pass, median µs, final x) of one pass of our filter."""
     import numpy as np
 
-    from hil.estimation.orbit_process import GEOMETRY_MEMO
-
     t, y, q = prepared_inputs(bundle, samples)
     f, meas = bundle.filter, bundle.measurement
-    GEOMETRY_MEMO.clear()  # every pass evaluates its geometry, as the first pass over these times does
     per = np.empty(len(t))
     clock = time.perf_counter_ns
     w0 = clock()
@@ -89,7 +86,6 @@ def _time_filterpy(bundle: Any, samples: Sequence[Any], models: str = "ours") ->
     from filterpy.kalman import MerweScaledSigmaPoints
     from filterpy.kalman import UnscentedKalmanFilter as FilterPyUKF
 
-    from hil.estimation.orbit_process import GEOMETRY_MEMO
     from hil.estimation.sigma_points import resolve_kappa
 
     lay, proc, meas = bundle.layout, bundle.process, bundle.measurement
@@ -129,7 +125,6 @@ def _time_filterpy(bundle: Any, samples: Sequence[Any], models: str = "ours") ->
     fp.Q = Qa
     fp.R = np.asarray(meas.measurement_noise_cov(0.0), dtype=float).reshape(1, 1)
     t, y, qs = prepared_inputs(bundle, samples)
-    GEOMETRY_MEMO.clear()
     per = np.empty(len(t))
     clock = time.perf_counter_ns
     t_prev = 0.0

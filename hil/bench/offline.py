@@ -37,7 +37,6 @@ def short_recording(src: Path, dst: Path, n_samples: int) -> Path:
 def estimate_timing(rec_dir: str | Path, work_dir: str | Path, quick: bool = False) -> dict[str, Any]:
     """Wall time of :func:`hil.estimate.estimate` with MCAP and RRD written (:mod:`hil.bench`)."""
     from hil.estimate import estimate
-    from hil.estimation.orbit_process import GEOMETRY_MEMO
 
     src = Path(rec_dir)
     work = Path(work_dir)
@@ -46,12 +45,10 @@ def estimate_timing(rec_dir: str | Path, work_dir: str | Path, quick: bool = Fal
     estimate(warm_dir, mcap_path=work / "warm.mcap", rrd_path=work / "warm.rrd")
     warm = time.perf_counter() - t0
     arc = short_recording(src, work / "arc-2h", 600) if quick else src
-    GEOMETRY_MEMO.clear()  # each timed run evaluates its geometry, as a run of its own process does
     t0 = time.perf_counter()
     res = estimate(arc, mcap_path=work / "run.mcap", rrd_path=work / "run.rrd")
     full = time.perf_counter() - t0
     n = int(res.summary["counters"].get("samples_processed", 0))
-    GEOMETRY_MEMO.clear()
     t0 = time.perf_counter()
     estimate(arc, mcap_path=None, rrd_path=None, truth=False)
     bare = time.perf_counter() - t0

@@ -80,11 +80,13 @@ Hairer, Nørsett & Wanner (1993) §II.1; Roh, Park & Choi (2007) §II.A.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import threading
 from collections import OrderedDict, deque
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -102,10 +104,10 @@ from hil.physics.time import Time
 __all__ = [
     "DEFAULT_STEP_S",
     "EnvironmentCache",
-    "GEOMETRY_MEMO",
     "GeometryMemo",
     "OrbitProcessModel",
     "StageEnvironment",
+    "geometry_memo",
     "rk4_substeps",
 ]
 
@@ -115,7 +117,7 @@ FloatArray = NDArray[np.float64]
 DEFAULT_STEP_S = 6.0
 #: Key resolution of the environment cache: times are keyed in integer microseconds.
 _KEY_PER_S = 1e6
-#: Bytes of evaluated geometry kept for the whole process (:class:`GeometryMemo`).
+#: Bytes of evaluated geometry a :func:`geometry_memo` block keeps at most.
 GEOMETRY_MEMO_BYTES = 256 * 2**20
 
 
@@ -143,13 +145,13 @@ Geometry = tuple[FloatArray, FloatArray, FloatArray, FloatArray]
 
 
 class GeometryMemo:
-    """Evaluated chunks of :class:`EnvironmentCache`, kept for the whole process (least recently used
-    dropped beyond ``max_bytes``).
+    """Evaluated chunks of :class:`EnvironmentCache`, kept for the caches that share the memo (least
+    recently used dropped beyond ``max_bytes``; :func:`geometry_memo` gives one to a block).
 
     A chunk is keyed by its environment (the epoch, the timescale's Earth orientation, the ephemeris and
     the orientation model) and the exact µs keys it holds, in order.  The geometry depends on those
-    alone, so a hit returns the very values an evaluation would: runs of one recording in one process
-    (``hil paper``, ``hil sweep``) evaluate it once.  The arrays are read-only.  Thread-safe.
+    alone, so a hit returns the very values an evaluation would: the runs of one campaign job on one
+    recording (``hil paper``, ``hil sweep``) evaluate it once.  The arrays are read-only.  Thread-safe.
     """
 
     def __init__(self, max_bytes: int = GEOMETRY_MEMO_BYTES) -> None:
@@ -200,8 +202,22 @@ class GeometryMemo:
             self._bytes = 0
 
 
-#: The process's :class:`GeometryMemo` (every :class:`EnvironmentCache` uses it unless given another).
-GEOMETRY_MEMO = GeometryMemo()
+_ACTIVE_MEMO: list[GeometryMemo | None] = [None]
+
+
+@contextlib.contextmanager
+def geometry_memo(max_bytes: int = GEOMETRY_MEMO_BYTES) -> Iterator[GeometryMemo]:
+    """A fresh :class:`GeometryMemo` for the :class:`EnvironmentCache` objects made inside the block
+    (those made outside use none): for the runs of one campaign job on one recording, dropped with
+    the block, so that no process keeps geometry beyond the runs that share it."""
+    memo = GeometryMemo(max_bytes)
+    prev = _ACTIVE_MEMO[0]
+    _ACTIVE_MEMO[0] = memo
+    try:
+        yield memo
+    finally:
+        _ACTIVE_MEMO[0] = prev
+        memo.clear()
 
 
 @dataclass(frozen=True, slots=True)
@@ -224,12 +240,12 @@ class EnvironmentCache:
     Entries are keyed by ``round(t · 1e6)`` (µs); the oldest chunks are dropped beyond
     ``max_entries``.  One cache can serve the process and the measurement models of one filter
     (they then share the stage time that is also the sample time).  The index is per instance; an
-    evaluated chunk is also kept in ``memo`` (:data:`GEOMETRY_MEMO`; None: no memo), where another
-    cache of the same environment asking for the same keys finds it.
+    evaluated chunk is also kept in ``memo`` (default: that of the enclosing :func:`geometry_memo`
+    block, else none), where another cache of the same environment asking for the same keys finds it.
     """
 
     def __init__(self, env: Environment, chunk_intervals: int = 100, max_entries: int = 50_000,
-                 memo: GeometryMemo | None = GEOMETRY_MEMO) -> None:
+                 memo: GeometryMemo | None | Literal["active"] = "active") -> None:
         if chunk_intervals < 1 or max_entries < 1:
             raise ConfigError("EnvironmentCache: chunk_intervals and max_entries must be ≥ 1")
         self.env = env
@@ -240,8 +256,8 @@ class EnvironmentCache:
         self._order: deque[tuple[int, list[int]]] = deque()
         self._next_id = 0
         self.n_evaluated = 0  #: times this cache evaluated so far (not those the memo held; diagnostics)
-        self.memo = memo
-        self._signature = GeometryMemo.signature(env) if memo is not None else ()
+        self.memo = _ACTIVE_MEMO[0] if memo == "active" else memo
+        self._signature = GeometryMemo.signature(env) if self.memo is not None else ()
 
     @property
     def epoch(self) -> Time:

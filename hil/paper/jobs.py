@@ -248,6 +248,8 @@ def run_job(job: Job) -> dict[str, Any]:
     Returns ``{"key", "seed", "generate_wall_s", "runs": [run record, ...]}``; a failing run is a
     record with ``"error"`` (the others go on).
     """
+    from hil.estimation.orbit_process import geometry_memo
+
     work = Path(job.work_dir)
     work.mkdir(parents=True, exist_ok=True)
     rec = Path(job.rec_dir)
@@ -258,26 +260,27 @@ def run_job(job: Job) -> dict[str, Any]:
             out["generate_wall_s"] = _generate(job.gen_toml, rec, work / TRUTH_CACHE_DIR)
             made.append(rec)
         decimated: dict[int, Path] = {}
-        for spec in job.runs:
-            t0 = time.perf_counter()
-            src = rec
-            try:
-                if spec.sample_every != 1:
-                    if spec.sample_every not in decimated:
-                        d = work / f"{rec.name}-every{spec.sample_every}-s{job.seed}"
-                        decimate_recording(rec, d, spec.sample_every)
-                        decimated[spec.sample_every] = d
-                        made.append(d)
-                    src = decimated[spec.sample_every]
-                r = _one_run(spec, src, work)
-            except Exception as exc:  # a failing run is reported, the table goes on
-                r = {**_run_record(spec), "error": f"{type(exc).__name__}: {exc}",
-                     "wall_s": time.perf_counter() - t0}
-            out["runs"].append(r)
-            extra = spec.case if spec.kind == "case" else ""
-            what = spec.row_id + ("" if spec.kind == "row" else f" [{spec.kind}{extra}]")
-            note(f"hil paper: {what} {spec.regime} seed {spec.seed} {spec.filter_type}: {_summary_line(r)} "
-                 f"({r['wall_s']:.1f} s)")
+        with geometry_memo():  # the runs on this recording share the geometry they evaluate
+            for spec in job.runs:
+                t0 = time.perf_counter()
+                src = rec
+                try:
+                    if spec.sample_every != 1:
+                        if spec.sample_every not in decimated:
+                            d = work / f"{rec.name}-every{spec.sample_every}-s{job.seed}"
+                            decimate_recording(rec, d, spec.sample_every)
+                            decimated[spec.sample_every] = d
+                            made.append(d)
+                        src = decimated[spec.sample_every]
+                    r = _one_run(spec, src, work)
+                except Exception as exc:  # a failing run is reported, the table goes on
+                    r = {**_run_record(spec), "error": f"{type(exc).__name__}: {exc}",
+                         "wall_s": time.perf_counter() - t0}
+                out["runs"].append(r)
+                extra = spec.case if spec.kind == "case" else ""
+                what = spec.row_id + ("" if spec.kind == "row" else f" [{spec.kind}{extra}]")
+                note(f"hil paper: {what} {spec.regime} seed {spec.seed} {spec.filter_type}: "
+                     f"{_summary_line(r)} ({r['wall_s']:.1f} s)")
     except Exception as exc:
         out["error"] = f"{type(exc).__name__}: {exc}"
         note(f"hil paper: job {job.key} seed {job.seed} failed: {out['error']}")
