@@ -231,11 +231,34 @@ def _stats(col: Any, bound: Any, duration_h: float) -> dict[str, Any]:
     }
 
 
+def _run_and_bound(rec: Path, scenario: Any, entry: dict[str, Any]) -> tuple[Any, Any, Any]:
+    """The run's pipeline over the recording ``rec`` and its information bound's (the EKF without
+    process noise, from the truth with the run's prior σ): ``(track, pipeline, bound track)``; their
+    wall times into ``entry``."""
+    from hil.estimation.tuning import resolve_filter_spec
+    from hil.scenario import parse_scenario
+
+    t1 = time.perf_counter()
+    col, pipe = _pipeline(rec, scenario)
+    entry["estimate_wall_s"] = time.perf_counter() - t1
+    d = scenario.to_dict()
+    prior = resolve_filter_spec(scenario)
+    d["filter"].update({"type": "ekf", "process_noise_acc_m_s2": 0.0, "process_noise_bstar": 0.0,
+                        "process_noise_bias_nT": 0.0, "gate_nis": math.inf, "lock_monitor": False,
+                        "acquisition": False, "initial_position_error_km": [0.0, 0.0, 0.0],
+                        "initial_velocity_error_m_s": [0.0, 0.0, 0.0],
+                        "sigma_position_km": prior.sigma_position_km,
+                        "sigma_velocity_m_s": prior.sigma_velocity_m_s})
+    t2 = time.perf_counter()
+    bound, _ = _pipeline(rec, parse_scenario(d, source=f"{scenario.name} (bound)"))
+    entry["bound_wall_s"] = time.perf_counter() - t2
+    return col, pipe, bound
+
+
 def run_one(job: dict[str, Any]) -> dict[str, Any]:
     """One sweep run (module docstring): ``job`` = ``{"index", "regime", "scenario", "work"}``."""
     from hil.campaign import worker_name
     from hil.estimation.orbit_process import geometry_memo
-    from hil.estimation.tuning import resolve_filter_spec
     from hil.scenario import parse_scenario
 
     sc_dict = job["scenario"]
@@ -253,41 +276,28 @@ def run_one(job: dict[str, Any]) -> dict[str, Any]:
     Path(job["work"]).mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f"{scenario.name}-", dir=job["work"]))
     t0 = time.perf_counter()
-    with geometry_memo():  # the run and its bound share the geometry of their recording
-        try:
-            sc_file = tmp / "scenario.toml"
-            sc_file.write_text(scenario.to_toml(), encoding="utf-8")
-            rec = tmp / "rec"
-            proc = subprocess.run([sys.executable, "-m", "firmware_sim.cli", "generate", str(sc_file),
-                                   "--out", str(rec), "--quiet"], capture_output=True, text=True, check=False)
-            if proc.returncode != 0:
-                raise DataError(f"firmware-sim generate failed ({proc.returncode}): "
-                                f"{proc.stderr.strip()[-1000:]}")
-            entry["generate_wall_s"] = time.perf_counter() - t0
-            t1 = time.perf_counter()
-            col, pipe = _pipeline(rec, scenario)
-            entry["estimate_wall_s"] = time.perf_counter() - t1
-            d = scenario.to_dict()
-            prior = resolve_filter_spec(scenario)
-            d["filter"].update({"type": "ekf", "process_noise_acc_m_s2": 0.0, "process_noise_bstar": 0.0,
-                                "process_noise_bias_nT": 0.0, "gate_nis": math.inf, "lock_monitor": False,
-                                "acquisition": False, "initial_position_error_km": [0.0, 0.0, 0.0],
-                                "initial_velocity_error_m_s": [0.0, 0.0, 0.0],
-                                "sigma_position_km": prior.sigma_position_km,
-                                "sigma_velocity_m_s": prior.sigma_velocity_m_s})
-            t2 = time.perf_counter()
-            bound, _ = _pipeline(rec, parse_scenario(d, source=f"{scenario.name} (bound)"))
-            entry["bound_wall_s"] = time.perf_counter() - t2
-            entry.update(_stats(col, bound, scenario.duration_h))
-            entry["modes"] = dict(pipe.mode_counts)
-            entry["mode_events"] = [e.to_dict() for e in pipe.modes.events]
-            entry["n_lost"] = sum(1 for e in pipe.modes.events if e.kind in ("lost", "impossible_state"))
-            entry["updates_rejected"] = int(pipe.counters.get("updates_rejected", 0))
-        except Exception as exc:  # a failing run is reported; the sweep goes on
-            entry["error"] = f"{type(exc).__name__}: {exc}"
-            entry["converged"] = False
-        finally:
-            shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        sc_file = tmp / "scenario.toml"
+        sc_file.write_text(scenario.to_toml(), encoding="utf-8")
+        rec = tmp / "rec"
+        proc = subprocess.run([sys.executable, "-m", "firmware_sim.cli", "generate", str(sc_file), "--out",
+                               str(rec), "--quiet"], capture_output=True, text=True, check=False)
+        if proc.returncode != 0:
+            raise DataError(f"firmware-sim generate failed ({proc.returncode}): "
+                            f"{proc.stderr.strip()[-1000:]}")
+        entry["generate_wall_s"] = time.perf_counter() - t0
+        with geometry_memo():  # the run and its bound share the geometry of their recording
+            col, pipe, bound = _run_and_bound(rec, scenario, entry)
+        entry.update(_stats(col, bound, scenario.duration_h))
+        entry["modes"] = dict(pipe.mode_counts)
+        entry["mode_events"] = [e.to_dict() for e in pipe.modes.events]
+        entry["n_lost"] = sum(1 for e in pipe.modes.events if e.kind in ("lost", "impossible_state"))
+        entry["updates_rejected"] = int(pipe.counters.get("updates_rejected", 0))
+    except Exception as exc:  # a failing run is reported; the sweep goes on
+        entry["error"] = f"{type(exc).__name__}: {exc}"
+        entry["converged"] = False
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     entry["wall_s"] = time.perf_counter() - t0
     return entry
 

@@ -296,9 +296,10 @@ class EnvironmentCache:
         else:
             mkey = (self._signature, np.array(ks, dtype=np.int64).tobytes())
             hit = memo.get(mkey)
-            got = self._evaluate(ks) if hit is None else hit
             if hit is None:
-                memo.put(mkey, got)
+                hit = self._evaluate(ks)
+                memo.put(mkey, hit)
+            got = hit
         cid = self._next_id
         self._next_id += 1
         self._chunks[cid] = got

@@ -242,6 +242,30 @@ def _summary_line(r: dict[str, Any]) -> str:
             f"{'—' if t5 is None else f'{t5:.1f} h'}")
 
 
+def _run_spec(spec: RunSpec, job: Job, rec: Path, work: Path, decimated: dict[int, Path],
+              made: list[Path]) -> dict[str, Any]:
+    """One run of ``job`` on its recording ``rec`` (or on its decimation, made once and noted in
+    ``decimated`` and ``made``); a failing run is a record with ``"error"``."""
+    t0 = time.perf_counter()
+    src = rec
+    try:
+        if spec.sample_every != 1:
+            if spec.sample_every not in decimated:
+                d = work / f"{rec.name}-every{spec.sample_every}-s{job.seed}"
+                decimate_recording(rec, d, spec.sample_every)
+                decimated[spec.sample_every] = d
+                made.append(d)
+            src = decimated[spec.sample_every]
+        r = _one_run(spec, src, work)
+    except Exception as exc:  # a failing run is reported, the table goes on
+        r = {**_run_record(spec), "error": f"{type(exc).__name__}: {exc}", "wall_s": time.perf_counter() - t0}
+    extra = spec.case if spec.kind == "case" else ""
+    what = spec.row_id + ("" if spec.kind == "row" else f" [{spec.kind}{extra}]")
+    note(f"hil paper: {what} {spec.regime} seed {spec.seed} {spec.filter_type}: {_summary_line(r)} "
+         f"({r['wall_s']:.1f} s)")
+    return r
+
+
 def run_job(job: Job) -> dict[str, Any]:
     """Make (or take) the job's recording, run its estimates, delete what it generated.
 
@@ -262,25 +286,7 @@ def run_job(job: Job) -> dict[str, Any]:
         decimated: dict[int, Path] = {}
         with geometry_memo():  # the runs on this recording share the geometry they evaluate
             for spec in job.runs:
-                t0 = time.perf_counter()
-                src = rec
-                try:
-                    if spec.sample_every != 1:
-                        if spec.sample_every not in decimated:
-                            d = work / f"{rec.name}-every{spec.sample_every}-s{job.seed}"
-                            decimate_recording(rec, d, spec.sample_every)
-                            decimated[spec.sample_every] = d
-                            made.append(d)
-                        src = decimated[spec.sample_every]
-                    r = _one_run(spec, src, work)
-                except Exception as exc:  # a failing run is reported, the table goes on
-                    r = {**_run_record(spec), "error": f"{type(exc).__name__}: {exc}",
-                         "wall_s": time.perf_counter() - t0}
-                out["runs"].append(r)
-                extra = spec.case if spec.kind == "case" else ""
-                what = spec.row_id + ("" if spec.kind == "row" else f" [{spec.kind}{extra}]")
-                note(f"hil paper: {what} {spec.regime} seed {spec.seed} {spec.filter_type}: "
-                     f"{_summary_line(r)} ({r['wall_s']:.1f} s)")
+                out["runs"].append(_run_spec(spec, job, rec, work, decimated, made))
     except Exception as exc:
         out["error"] = f"{type(exc).__name__}: {exc}"
         note(f"hil paper: job {job.key} seed {job.seed} failed: {out['error']}")
