@@ -13,6 +13,7 @@ Exit codes: 0 success; 2 a bad scenario, fault spec, CSV layout or command-line 
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import math
 import sys
 import tempfile
@@ -135,6 +136,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    if not faulthandler.is_enabled():  # a crash in compiled code prints every thread's Python stack
+        faulthandler.enable()
     show_scenario_deprecations("firmware-sim")
     parser = build_parser()
     args = parser.parse_args(argv)

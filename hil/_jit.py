@@ -5,6 +5,9 @@ instead of raising ``ZeroDivisionError``.  Without the check in every division t
 sigma points and stage points vectorise.  A result that is finite is the same either way; the
 kernels' callers test their outputs for finiteness (an impossible state, a covariance that is not
 positive definite) rather than catching exceptions from inside a kernel.
+
+Importing this module makes the process's numba compilations exclusive across processes
+(:func:`hil._jit_cache.serialise_compiles`), so processes started together share one cache safely.
 """
 
 from __future__ import annotations
@@ -13,7 +16,11 @@ from typing import Any
 
 import numba
 
+from hil._jit_cache import serialise_compiles
+
 __all__ = ["njit"]
+
+serialise_compiles()
 
 
 def njit(*args: Any, **kwargs: Any) -> Any:

@@ -15,6 +15,19 @@ points ``NUMBA_CACHE_DIR`` at the first writable one of
 
 and issues one :class:`JitCacheWarning` naming it.  The variable is inherited by child processes,
 so a service and the processes it starts share one cache and warn once.
+
+numba's cache is not safe for processes that compile the same kernels at the same time: each
+function's index file is read, extended and written back without a lock, so two processes that
+save different signatures (or CPU targets) of one function at once can both number their entry
+``.2``, one index entry is lost and the other can point at the other's machine code, which
+crashes the next process that loads it (numba issues 4807 and 10128).  Two services started
+together on a fresh installation, or the workers of a campaign, do exactly that.
+:func:`serialise_compiles` makes every numba compilation of a process that imported :mod:`hil._jit`
+hold an exclusive ``flock`` on one lock file beside the cache (:func:`compile_lock_path`) for as long
+as it holds numba's own in-process compiler lock.  A process that waits then finds the kernels the
+other one compiled in the cache and loads them instead of compiling them again.  Where the file
+cannot be opened or locked (no writable cache, a file system without locks) compiling goes on
+unlocked, as numba alone would.
 """
 
 from __future__ import annotations
@@ -23,13 +36,20 @@ import os
 import stat
 import sys
 import tempfile
+import threading
 import warnings
 from pathlib import Path
+from typing import Any
 
-__all__ = ["JitCacheWarning", "KERNEL_DIRS", "ensure_writable_cache", "writable_dir"]
+__all__ = ["COMPILE_LOCK_NAME", "JitCacheWarning", "KERNEL_DIRS", "compile_lock_path",
+           "ensure_writable_cache", "serialise_compiles", "writable_dir"]
 
 #: Subpackages of :mod:`hil` that define ``cache=True`` kernels (their ``__pycache__`` holds the cache).
 KERNEL_DIRS = ("physics", "geomag", "estimation")
+
+
+#: The lock file every compiling process holds (in ``NUMBA_CACHE_DIR``, else in ``hil/__pycache__``).
+COMPILE_LOCK_NAME = "magnav-hil-numba-compile.lock"
 
 
 class JitCacheWarning(UserWarning):
@@ -117,3 +137,113 @@ def ensure_writable_cache(package_dir: Path | None = None) -> Path | None:
     warnings.warn(f"{pkg} is read-only: numba's kernel cache is kept in {chosen} "
                   "(set NUMBA_CACHE_DIR to choose another place)", JitCacheWarning, stacklevel=2)
     return chosen
+
+
+def compile_lock_path() -> Path:
+    """The file whose ``flock`` serialises numba compilations across processes: in numba's cache
+    directory when ``NUMBA_CACHE_DIR`` is set (by the user or by :func:`ensure_writable_cache`), else
+    in this package's ``__pycache__``, beside the kernel caches."""
+    cfg = sys.modules.get("numba.core.config")
+    cache_dir = getattr(cfg, "CACHE_DIR", "") if cfg is not None else os.environ.get("NUMBA_CACHE_DIR", "")
+    base = Path(cache_dir) if cache_dir else Path(__file__).resolve().parent / "__pycache__"
+    return base / COMPILE_LOCK_NAME
+
+
+class _CompileLock:
+    """A listener on numba's ``numba:compiler_lock`` event (:mod:`numba.core.event`): numba
+    broadcasts its start before it takes its in-process compiler lock and its end after it let go.
+    The outermost start of a thread takes this object's own re-entrant lock, then the file lock;
+    the matching end releases both.  Taking the thread lock first keeps the order of the two locks
+    the same for every thread, and makes the depth count a single thread's."""
+
+    def __init__(self) -> None:
+        self._thread_lock = threading.RLock()
+        self._depth = 0
+        self._fd: int | None = None
+        self._pid = 0
+        self._path: Path | None = None
+        self._unavailable_path: Path | None = None  # could not be opened or locked: not tried again
+
+    def _open(self) -> int | None:
+        path = compile_lock_path()
+        if self._fd is not None and self._pid == os.getpid() and path == self._path:
+            return self._fd
+        if self._pid == os.getpid():
+            self._close()  # the cache directory changed
+        self._fd = None  # a forked child shares the parent's open file, hence its lock: open anew
+        if path == self._unavailable_path:
+            return None
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self._fd = os.open(path, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o600)
+        except OSError:
+            self._unavailable_path = path
+            return None
+        self._pid, self._path = os.getpid(), path
+        return self._fd
+
+    def on_start(self, event: Any) -> None:
+        self._thread_lock.acquire()
+        if self._depth == 0:
+            fd = self._open()
+            if fd is not None:
+                try:
+                    import fcntl
+
+                    fcntl.flock(fd, fcntl.LOCK_EX)
+                except (ImportError, OSError):
+                    self._unavailable_path = self._path
+                    self._close()
+                except BaseException:  # interrupted while waiting: numba will not take its lock
+                    self._thread_lock.release()
+                    raise
+        self._depth += 1
+
+    def on_end(self, event: Any) -> None:
+        if self._depth == 0:  # registered while a compilation was under way
+            return
+        self._depth -= 1
+        if self._depth == 0 and self._fd is not None:
+            try:
+                import fcntl
+
+                fcntl.flock(self._fd, fcntl.LOCK_UN)
+            except (ImportError, OSError):
+                self._close()
+        self._thread_lock.release()
+
+    def _close(self) -> None:
+        if self._fd is not None:
+            try:
+                os.close(self._fd)
+            except OSError:
+                pass
+            self._fd = None
+
+    def held(self) -> bool:
+        """Whether this process holds the file lock now (for tests)."""
+        return self._depth > 0 and self._fd is not None
+
+
+_compile_lock: _CompileLock | None = None
+
+
+def serialise_compiles() -> _CompileLock:
+    """Register the cross-process compile lock with numba (module docstring); idempotent.
+    Returns the listener."""
+    global _compile_lock
+    if _compile_lock is None:
+        from numba.core import event
+
+        lock = _CompileLock()
+
+        class _Listener(event.Listener):
+            def on_start(self, ev: Any) -> None:
+                lock.on_start(ev)
+
+            def on_end(self, ev: Any) -> None:
+                lock.on_end(ev)
+
+        event.register("numba:compiler_lock", _Listener())
+        _compile_lock = lock
+    return _compile_lock

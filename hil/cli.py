@@ -11,6 +11,7 @@ or command line (:class:`~hil.errors.ConfigError`, docs/guide/service.md); 130 i
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import importlib
 import importlib.util
 import sys
@@ -47,6 +48,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    if not faulthandler.is_enabled():  # a crash in compiled code prints every thread's Python stack
+        faulthandler.enable()
     show_scenario_deprecations("hil")
     parser = build_parser()
     args = parser.parse_args(argv)

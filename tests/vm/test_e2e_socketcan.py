@@ -49,10 +49,11 @@ READY_TIMEOUT_S = 900.0
 RUN_TIMEOUT_S = 300.0
 #: zenoh's DROP congestion control waits 1 ms (guest time) for a transmit-queue slot before it drops
 #: a put.  On the emulated CPU the guest's zenoh threads, the replay, candump and the subscriber
-#: share the vCPUs, and a stalled transmit task can hold a slot for longer than that; the service of
-#: this test waits up to 200 ms instead, so that what it checks is the path, not the guest's speed.
-ZENOH_CONFIG = ("{transport: {link: {tx: {queue: {congestion_control: {drop: {wait_before_drop: 200000}}}}}}}"
-                "  // µs\n")
+#: share the vCPUs, and a stalled transmit task can hold a slot for hundreds of milliseconds; the
+#: service of this test waits up to 1 s instead, so that what it checks is the path, not the guest's
+#: speed.
+ZENOH_CONFIG = ("{transport: {link: {tx: {queue: {congestion_control: {drop: "
+                "{wait_before_drop: 1000000}}}}}}}  // µs\n")
 SUBSCRIBER = r"""
 import json, signal, sys, threading
 from hil.io.zenoh_io import ZenohWatcher, zenoh_config
@@ -120,7 +121,8 @@ def _wait_ready(bg: Background) -> Background:
 @pytest.fixture(scope="module")
 def canplayer_service(rec: Path) -> Iterator[tuple[Background, Path]]:
     """The second test's service, on its own vcan1, started early: in the emulated guest a service
-    needs minutes to import and load its kernels, so the two start-ups overlap."""
+    needs minutes to import and load its kernels, so the two start-ups overlap.  Their compilations
+    take turns (hil._jit_cache.serialise_compiles): what one compiled, the other loads."""
     from hil.vcan import vcan_down, vcan_up
 
     vcan_up("vcan1")
