@@ -5,9 +5,17 @@
 #
 # Environment: HIL_VM_VENV (default .venv; must hold the package and virtme-ng: .ci/vm/setup.sh),
 #              HIL_VM_TIMEOUT_S (default 1800: the whole stage, boot included; qemu runs without KVM,
-#              so the time follows the host CPU: 359 s in all on a Xeon, 792 s of pytest alone on an
-#              AMD EPYC where 900 s cut the guest off after its tests had passed),
-#              HIL_VM_CPUS (2), HIL_VM_MEMORY (2G).
+#              so the time follows the host CPU: 353 s in all on an AMD EPYC with the kernels
+#              compiled on the host, 1,203 s when the guest compiled them),
+#              HIL_VM_CPUS (2), HIL_VM_MEMORY (2G),
+#              HIL_VM_PRECOMPILE (1; 0: the guest compiles numba's kernels itself, see below).
+#
+# The guest's CPU is emulated and its model is not this machine's, so the numba cache that the host
+# filled does not apply there: the services of tests/vm would compile every kernel under TCG (about
+# 500-700 s before "ready" on an AMD EPYC).  Before the boot, the stage therefore runs `hil demo` over
+# the same 20 minutes of the shipped recording on this machine with NUMBA_CPU_NAME=generic (code for
+# any x86-64 CPU, cached beside the host's own entries), and the guest runs with NUMBA_CPU_NAME=generic
+# too: it loads those kernels instead of compiling them.
 #
 # The guest sees this machine's root filesystem read-only over 9p; --rwdir makes /tmp and the repo
 # writable (pytest's cache and the tests' output files go to a fresh directory under /tmp, printed at
@@ -26,6 +34,7 @@ VENV=$(cd "$VENV" 2>/dev/null && pwd -P) || die "venv '${HIL_VM_VENV:-.venv}' no
 TIMEOUT_S=${HIL_VM_TIMEOUT_S:-1800}
 CPUS=${HIL_VM_CPUS:-2}
 MEMORY=${HIL_VM_MEMORY:-2G}
+PRECOMPILE=${HIL_VM_PRECOMPILE:-1}
 
 [ -x "$VENV/bin/python" ] || die "$VENV/bin/python missing"
 [ -x "$VENV/bin/vng" ] || die "$VENV/bin/vng missing: run .ci/vm/setup.sh $VENV"
@@ -59,6 +68,7 @@ ip -details link show dev vcan0
 mkdir -p "$OUT/home" "$OUT/work"
 export HOME="$OUT/home" MPLCONFIGDIR="$OUT/home/mpl" HIL_IN_VM=1 HIL_VM_OUT="$OUT/work"
 export PATH="$VENV/bin:\$PATH" PYTHONUNBUFFERED=1
+$( [ "$PRECOMPILE" = 1 ] && echo 'export NUMBA_CPU_NAME=generic  # the kernels compiled before the boot' )
 cd "$REPO" || fail "cannot cd to $REPO"
 t_tests=\$(date +%s.%N)
 "$VENV/bin/python" -m pytest -q -rs -o cache_dir="$OUT/pytest_cache" --junitxml="$JUNIT" tests/vm$PYTEST_ARGS
@@ -76,6 +86,15 @@ case "$REPO/" in
   /tmp/*) ;;  # already writable through /tmp
   *) RWDIRS+=(--rwdir "$REPO") ;;
 esac
+
+if [ "$PRECOMPILE" = 1 ]; then
+  log "compiling the guest's kernels here for a generic x86-64 CPU (hil demo, NUMBA_CPU_NAME=generic)"
+  t_pre=$(date +%s.%N)
+  NUMBA_CPU_NAME=generic "$VENV/bin/python" -m hil.cli demo --duration-h 0.34 --out "$OUT/precompile" \
+    --quiet >"$OUT/precompile.log" 2>&1 \
+    || { tail -n 30 "$OUT/precompile.log" >&2; die "the generic-CPU compile (hil demo) failed; log in $OUT/precompile.log"; }
+  log "$(awk -v a="$t_pre" -v b="$(date +%s.%N)" 'BEGIN { printf "kernels compiled in %.1f s", b - a }')"
+fi
 
 log "kernel $kernel, timeout ${TIMEOUT_S} s, output $OUT"
 t0=$(date +%s.%N)

@@ -8,9 +8,10 @@ same recording replayed by can-utils ``canplayer`` must be accepted too (every s
 The guest's CPU is emulated (TCG): everything is ~10–30× slower than on the host, so the recording
 is short — the first 20 minutes of the shipped MAGSAT-like recording (101 samples at 12 s, 505
 frames; cut, not generated: generating a truth orbit in the guest takes minutes) — and the replays
-slow (~100 frames/s).  The first stage run after a change to a numba kernel compiles it in the
-guest (the guest's CPU model differs from the host's, so the host's cache does not apply; ~3 min);
-the compiled code is cached in the repository's ``__pycache__`` for the next runs.
+slow (~100 frames/s).  The guest's CPU model differs from the host's, so the host's own numba cache
+does not apply here: ``.ci/vm/run-stage.sh`` compiles the kernels on the host for a generic x86-64
+CPU before the boot and runs the guest with ``NUMBA_CPU_NAME=generic``, so the services load them
+(with ``HIL_VM_PRECOMPILE=0`` they compile in the guest instead, 500–700 s before "ready").
 
 Nothing here prints: in the guest pytest's capture files live on the 9p-mounted /tmp, where
 truncating an unlinked file fails (ENOENT), so any captured output would break the run.  The
@@ -42,18 +43,19 @@ N_SAMPLES = 101
 N_FRAMES = 5 * N_SAMPLES
 #: ~100 frames/s for 12 s samples: 505 frames in about 5 s.
 SPEED = 240.0
-#: Emulated CPU: imports and the numba cache (or a compile, when the guest's CPU model differs from
-#: the host's that filled the cache) take long here: `hil serve` reported a warm-up of 398 s on an
-#: AMD EPYC host, so 600 s left too little margin.
+#: Emulated CPU: imports and loading the numba cache take long here, and a compile in the guest
+#: (``HIL_VM_PRECOMPILE=0``) took 500–700 s before "ready" on an AMD EPYC host.
 READY_TIMEOUT_S = 900.0
 RUN_TIMEOUT_S = 300.0
-#: zenoh's DROP congestion control waits 1 ms (guest time) for a transmit-queue slot before it drops
-#: a put.  On the emulated CPU the guest's zenoh threads, the replay, candump and the subscriber
-#: share the vCPUs, and a stalled transmit task can hold a slot for hundreds of milliseconds; the
-#: service of this test waits up to 1 s instead, so that what it checks is the path, not the guest's
-#: speed.
-ZENOH_CONFIG = ("{transport: {link: {tx: {queue: {congestion_control: {drop: "
-                "{wait_before_drop: 1000000}}}}}}}  // µs\n")
+#: The service publishes with zenoh's DROP congestion control (hil.io.zenoh_io): a put that finds
+#: the transmit queue full is dropped after a wait.  On the emulated CPU the guest's zenoh threads,
+#: the replay, candump and the subscriber share the vCPUs, and states were lost there (the second
+#: state of the run, in two stage runs; in the second with a wait of 1 s instead of 1 ms).  What
+#: this test checks is the path, not the guest's speed, so its service overrides the publishers'
+#: congestion control to BLOCK (zenoh's ``qos/publication`` overwrite): the service's publisher
+#: thread then waits for a slot, and the filter, which hands the records over to that thread,
+#: does not.
+ZENOH_CONFIG = ('{qos: {publication: [{key_exprs: ["hil/**"], config: {congestion_control: "block"}}]}}\n')
 SUBSCRIBER = r"""
 import json, signal, sys, threading
 from hil.io.zenoh_io import ZenohWatcher, zenoh_config
