@@ -88,7 +88,10 @@ def _waiters(path: Path) -> int:
     return n
 
 
-@pytest.mark.skipif(not Path("/proc/locks").exists(), reason="needs /proc/locks (Linux)")
+# Only the kernel's lock table shows that the child waits on the lock rather than being slow; without
+# it (not Linux) the two tests above still check that a compilation holds the lock.
+@pytest.mark.skipif(not Path("/proc/locks").exists(),
+                    reason="needs /proc/locks (Linux) to see the child wait on the lock")
 def test_a_second_process_waits_for_the_first_to_finish_compiling(tmp_path: Path) -> None:
     """The test holds the lock as a compiling process would; a child that compiles a kernel blocks
     on it (seen in ``/proc/locks``), and completes once the lock is released."""
