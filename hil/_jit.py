@@ -7,7 +7,9 @@ kernels' callers test their outputs for finiteness (an impossible state, a covar
 positive definite) rather than catching exceptions from inside a kernel.
 
 Importing this module makes the process's numba compilations exclusive across processes
-(:func:`hil._jit_cache.serialise_compiles`), so processes started together share one cache safely.
+(:func:`hil._jit_cache.serialise_compiles`), so processes started together share one cache safely,
+and makes a change to any kernel source recompile every kernel
+(:func:`hil._jit_cache.stamp_with_package_sources`).
 """
 
 from __future__ import annotations
@@ -16,11 +18,12 @@ from typing import Any
 
 import numba
 
-from hil._jit_cache import serialise_compiles
+from hil._jit_cache import serialise_compiles, stamp_with_package_sources
 
 __all__ = ["njit"]
 
 serialise_compiles()
+stamp_with_package_sources()
 
 
 def njit(*args: Any, **kwargs: Any) -> Any:

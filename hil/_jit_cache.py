@@ -28,10 +28,19 @@ as it holds numba's own in-process compiler lock.  A process that waits then fin
 other one compiled in the cache and loads them instead of compiling them again.  Where the file
 cannot be opened or locked (no writable cache, a file system without locks) compiling goes on
 unlocked, as numba alone would.
+
+numba marks a function's cache as fresh by a hash of the function's own source file.  A kernel
+that calls (and inlines) kernels of other modules, or freezes their constants, would then load its
+old machine code after only those modules changed, as after a ``git pull`` into an editable
+install.  :func:`stamp_with_package_sources` makes the freshness stamp of every :mod:`hil` kernel the
+hash of all the kernel sources together (:func:`kernel_sources_digest`): a change to any of them
+recompiles every kernel once.
 """
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import os
 import stat
 import sys
@@ -42,7 +51,8 @@ from pathlib import Path
 from typing import Any
 
 __all__ = ["COMPILE_LOCK_NAME", "JitCacheWarning", "KERNEL_DIRS", "compile_lock_path",
-           "ensure_writable_cache", "serialise_compiles", "writable_dir"]
+           "ensure_writable_cache", "kernel_sources_digest", "serialise_compiles",
+           "stamp_with_package_sources", "writable_dir"]
 
 #: Subpackages of :mod:`hil` that define ``cache=True`` kernels (their ``__pycache__`` holds the cache).
 KERNEL_DIRS = ("physics", "geomag", "estimation")
@@ -247,3 +257,75 @@ def serialise_compiles() -> _CompileLock:
         event.register("numba:compiler_lock", _Listener())
         _compile_lock = lock
     return _compile_lock
+
+
+#: The package's own directory (the kernels' sources are below it).
+_PACKAGE_DIR = Path(__file__).resolve().parent
+
+
+def kernel_sources_digest(package_dir: Path | None = None) -> bytes:
+    """SHA-256 over the path and content of every ``.py`` file of the :data:`KERNEL_DIRS` and of
+    ``_jit.py`` below ``package_dir`` (default: this package), in sorted order: what the kernels
+    are compiled from, the modules they inline and the constants they freeze."""
+    root = package_dir if package_dir is not None else _PACKAGE_DIR
+    files = sorted({root / "_jit.py", *(f for d in KERNEL_DIRS for f in (root / d).rglob("*.py"))})
+    h = hashlib.sha256()
+    for f in files:
+        if not f.is_file():
+            continue
+        h.update(f.relative_to(root).as_posix().encode())
+        h.update(b"\0")
+        h.update(f.read_bytes())
+        h.update(b"\0")
+    return h.digest()
+
+
+@functools.cache
+def _process_digest() -> bytes:
+    """:func:`kernel_sources_digest` of this package, once per process: the sources the process's
+    kernels were defined from (an edit while it runs does not change the code it compiles)."""
+    return kernel_sources_digest()
+
+
+def _in_package(py_file: str) -> bool:
+    try:
+        Path(py_file).resolve().relative_to(_PACKAGE_DIR)
+    except (OSError, ValueError):
+        return False
+    return True
+
+
+_stamped = False
+
+
+def stamp_with_package_sources() -> bool:
+    """Make :func:`kernel_sources_digest` the cache freshness stamp of every kernel defined in this
+    package (module docstring); numba's own locators, in numba's order, decide where the cache is.
+    Functions outside the package keep numba's stamp.  Idempotent; False when this numba has no
+    locator list to extend (its own stamp then applies)."""
+    global _stamped
+    if _stamped:
+        return True
+    from numba.core import caching
+
+    impl = getattr(caching, "CacheImpl", None)
+    classes = getattr(impl, "_locator_classes", None)
+    if not isinstance(classes, list):
+        return False
+
+    class _PackageStamp:
+        @classmethod
+        def from_function(cls, py_func: Any, py_file: str) -> Any:
+            if not _in_package(py_file):
+                return None
+            return super().from_function(py_func, py_file)  # type: ignore[misc]
+
+        def get_source_stamp(self) -> bytes:
+            return _process_digest()
+
+    ours = [type(f"Package{base.__name__}", (_PackageStamp, base), {})
+            for base in (caching.UserProvidedCacheLocator, caching.InTreeCacheLocator,
+                         caching.UserWideCacheLocator)]
+    classes[:0] = ours
+    _stamped = True
+    return True

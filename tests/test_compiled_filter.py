@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from hil.errors import ConfigError
+from hil.errors import ConfigError, EstimationError
 from hil.estimation.compiled import CompiledEKF, CompiledUKF
 from hil.estimation.setup import build_filter
 from hil.estimation.ukf import FilterState, UnscentedKalmanFilter
@@ -263,7 +263,6 @@ def test_attitude_binding_equals_quat_to_matrix() -> None:
     for _ in range(500):
         q = rng.standard_normal(4) * rng.uniform(0.01, 100.0)
         np.testing.assert_array_equal(FieldMeasurementModel._attitude(q), quat_to_matrix(q))
-    from hil.errors import EstimationError
 
     for bad in ([0.0, 0.0, 0.0, 0.0], [1.0, math.nan, 0.0, 0.0], [1.0, 0.0, 0.0]):
         with pytest.raises(EstimationError):
@@ -290,6 +289,38 @@ def test_smoother_on_the_compiled_history_matches_the_reference(scenario: Scenar
     sig = np.sqrt(np.einsum("kii->ki", ref.P))
     assert float((np.abs(cmp_.x - ref.x) / (np.abs(ref.x) + sig)).max()) <= TOL
     assert float((np.abs(cmp_.P - ref.P) / (sig[:, :, None] * sig[:, None, :])).max()) <= TOL
+
+
+def test_the_cross_covariance_is_left_out_only_without_a_history(scenario: Scenario) -> None:
+    """Without ``record_history`` the compiled UKF skips the smoother's cross-covariance and its state is
+    the same bits; with it, the cross-covariance is the reference's; a history without it is refused."""
+    from hil.bench import bench_scenario, load_samples, prepared_inputs
+    from hil.estimation.filter_records import FilterHistory
+    from hil.estimation.smoother import UnscentedRTSSmoother
+
+    sc = bench_scenario(scenario, "ukf")
+    samples = load_samples(REC / "frames.log", 20)
+    runs = {}
+    for impl, hist in (("compiled", False), ("compiled", True), ("reference", True)):
+        b = build_filter(sc, implementation=impl)
+        b.filter.record_history = hist
+        t, y, q = prepared_inputs(b, samples)
+        recs = []
+        for k in range(len(t)):
+            recs.append(b.filter.predict(t[k]))
+            b.filter.update(y[k], t[k], model=b.measurement.for_sample(q[k]))
+        runs[(impl, hist)] = (recs, np.array(b.filter.x), np.array(b.filter.P), b.filter.state)
+    bare, kept, ref = runs[("compiled", False)], runs[("compiled", True)], runs[("reference", True)]
+    assert all(r is None or r.C is None for r in bare[0])
+    assert np.array_equal(bare[1], kept[1]) and np.array_equal(bare[2], kept[2])
+    for a, b_ in zip(kept[0], ref[0], strict=True):
+        if a is None:
+            continue
+        s = np.sqrt(np.outer(np.diagonal(a.P0), np.diagonal(a.P1)))
+        assert a.C is not None and float((np.abs(a.C - b_.C) / s).max()) <= TOL
+    steps = tuple(r for r in bare[0] if r is not None)
+    with pytest.raises(EstimationError, match="cross-covariance"):
+        UnscentedRTSSmoother().smooth(FilterHistory(steps, bare[3]))
 
 
 @pytest.mark.parametrize("kind", ["ukf", "ekf"])

@@ -217,14 +217,16 @@ class CompiledUKF(_CompiledSteps, UnscentedKalmanFilter):
                 scr = self._predict_scratch = (np.empty((2 * L + 1, n)), np.empty((q, q)))
             X1, sq = scr
         x1, P1, C, chol = _step_outputs(n)
+        want_c = self.record_history  # the cross-covariance is the smoother's input only
         args = (x, self._chol, sq_in, cp.rsw, cp.rsw_var, wts.gamma, wts.wm0, wts.wc0,
-                wts.w, *cp.kernel_args(t0, t1), X1, x1, P1, C, chol, sq)
+                wts.w, *cp.kernel_args(t0, t1), X1, x1, P1, want_c, C, chol, sq)
         status = compiled_ukf.ukf_predict_kernel(*args)
+        Ck = C if want_c else None
         if status == compiled_ukf.STATUS_Q_SINGULAR:
             return UnscentedKalmanFilter.predict(self, t1)
         if status == compiled_ukf.STATUS_NOT_PD:  # the reference's checks and repair, from the kernel's P̄
-            return self._conclude_predict(t1, X1, x1, P1, None, C, wts)
-        return self._conclude_predict(t1, X1, x1, P1, chol, C, wts)
+            return self._conclude_predict(t1, X1, x1, P1, None, Ck, wts)
+        return self._conclude_predict(t1, X1, x1, P1, chol, Ck, wts)
 
     # --------------------------------------------------------------- update
     def _measurement_moments(self, model: Any, t_s: float, m: int

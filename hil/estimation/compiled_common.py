@@ -16,6 +16,7 @@ from hil.physics.constants import IGRF_REFERENCE_RADIUS_M
 __all__ = [
     "body_from_itrf_kernel",
     "chol_cross_cov",
+    "chol_cross_cov_wide",
     "cholesky_lower",
     "deviations",
     "gain_step",
@@ -26,7 +27,9 @@ __all__ = [
     "symmetrise_factor",
     "symmetrise_into",
     "weighted_mean",
+    "weighted_mean_wide",
     "weighted_outer",
+    "weighted_outer_wide",
 ]
 
 
@@ -158,6 +161,110 @@ def chol_cross_cov(chol, D, off, wg, out):  # pragma: no cover - compiled
             for k in range(i + 1):
                 s += chol[i, k] * (D[1 + k, j] - D[off + 1 + k, j])
             out[i, j] = wg * s
+
+
+@njit(cache=True, inline="always")
+def weighted_mean_wide(X, wm0, w, out):  # pragma: no cover - compiled
+    """``out = W₀ X[0] + Σ_{p≥1} w X[p]``: the unscented mean of the points X (N, k), eqs. (8), (9),
+    for many columns k: the k sums side by side, the points outermost (each sum over p from 0 up, as
+    :func:`weighted_mean`, so the same bits)."""
+    k = X.shape[1]
+    for i in range(k):
+        out[i] = wm0 * X[0, i]
+    for p in range(1, X.shape[0]):
+        for i in range(k):
+            out[i] += w * X[p, i]
+
+
+@njit(cache=True, inline="always")
+def weighted_outer_wide(D, wc0, w, out, mirror):  # pragma: no cover - compiled
+    """``out = W₀ᶜ D[0] D[0]ᵀ + Σ_{p≥1} w D[p] D[p]ᵀ`` (k, k) from deviations D (N, k).
+
+    ``mirror``: evaluate the upper triangle and copy it to the lower one (a symmetric result);
+    otherwise every entry is summed in its own order.  :func:`weighted_outer` for many columns k: eight
+    (then four) entries of a row are summed side by side, independent sums, each over p from 0 up as
+    there, so the same bits."""
+    k = D.shape[1]
+    N = D.shape[0]
+    for a in range(k):
+        b = a if mirror else 0
+        while b + 8 <= k:
+            da = wc0 * D[0, a]
+            s0 = da * D[0, b]
+            s1 = da * D[0, b + 1]
+            s2 = da * D[0, b + 2]
+            s3 = da * D[0, b + 3]
+            s4 = da * D[0, b + 4]
+            s5 = da * D[0, b + 5]
+            s6 = da * D[0, b + 6]
+            s7 = da * D[0, b + 7]
+            for p in range(1, N):
+                da = w * D[p, a]
+                s0 += da * D[p, b]
+                s1 += da * D[p, b + 1]
+                s2 += da * D[p, b + 2]
+                s3 += da * D[p, b + 3]
+                s4 += da * D[p, b + 4]
+                s5 += da * D[p, b + 5]
+                s6 += da * D[p, b + 6]
+                s7 += da * D[p, b + 7]
+            out[a, b] = s0
+            out[a, b + 1] = s1
+            out[a, b + 2] = s2
+            out[a, b + 3] = s3
+            out[a, b + 4] = s4
+            out[a, b + 5] = s5
+            out[a, b + 6] = s6
+            out[a, b + 7] = s7
+            b += 8
+        while b + 4 <= k:
+            da = wc0 * D[0, a]
+            s0 = da * D[0, b]
+            s1 = da * D[0, b + 1]
+            s2 = da * D[0, b + 2]
+            s3 = da * D[0, b + 3]
+            for p in range(1, N):
+                da = w * D[p, a]
+                s0 += da * D[p, b]
+                s1 += da * D[p, b + 1]
+                s2 += da * D[p, b + 2]
+                s3 += da * D[p, b + 3]
+            out[a, b] = s0
+            out[a, b + 1] = s1
+            out[a, b + 2] = s2
+            out[a, b + 3] = s3
+            b += 4
+        while b < k:
+            s0 = wc0 * D[0, a] * D[0, b]
+            for p in range(1, N):
+                s0 += w * D[p, a] * D[p, b]
+            out[a, b] = s0
+            b += 1
+        if mirror:
+            for c in range(a + 1, k):
+                out[c, a] = out[a, c]
+
+
+@njit(cache=True, inline="always")
+def chol_cross_cov_wide(chol, D, off, wg, out):  # pragma: no cover - compiled
+    """``out = (w γ) chol (D₊ − D₋)`` (n, k): the cross-covariance Σ W (χ − x)(Y − ȳ)ᵀ of points drawn as
+    x ± γ chol[:, j] (rows 1 + j and ``off`` + 1 + j of the deviations D), chol lower triangular.
+    :func:`chol_cross_cov` for many columns k: the entries of a row side by side (each sum over the
+    columns of chol from 0 up, so the same bits)."""
+    n = chol.shape[0]
+    m = out.shape[1]
+    for i in range(n):
+        row = out[i]
+        for j in range(m):
+            row[j] = 0.0
+        for k in range(i + 1):
+            c = chol[i, k]
+            dp = D[1 + k]
+            dm = D[off + 1 + k]
+            for j in range(m):
+                row[j] += c * (dp[j] - dm[j])
+        for j in range(m):
+            row[j] = wg * row[j]
 
 
 @njit(cache=True, inline="always")

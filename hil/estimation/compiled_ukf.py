@@ -30,6 +30,7 @@ from hil._jit import njit
 from hil.estimation.compiled_common import (
     body_from_itrf_kernel,
     chol_cross_cov,
+    chol_cross_cov_wide,
     cholesky_lower,
     deviations,
     gain_step,
@@ -39,7 +40,9 @@ from hil.estimation.compiled_common import (
     rsw_rows,
     symmetrise_factor,
     weighted_mean,
+    weighted_mean_wide,
     weighted_outer,
+    weighted_outer_wide,
 )
 from hil.estimation.compiled_forces import rk4_points
 from hil.physics.constants import IGRF_REFERENCE_RADIUS_M
@@ -175,10 +178,11 @@ def propagate_points(chi_x, chi_w, lay, phi_ext, gam_ext, nsub, h, ms, suns, moo
 
 @njit(cache=True)
 def ukf_predict_kernel(x, chol, sq_in, use_rsw, rsw_var, gamma, wm0, wc0, w, lay, phi_ext, gam_ext, nsub, h,
-                       j_st, ms_all, suns_all, moons_all, grav, hp, fp, ip, X1, x1, P1, C, L1,
+                       j_st, ms_all, suns_all, moons_all, grav, hp, fp, ip, X1, x1, P1, want_c, C, L1,
                        sq):  # pragma: no cover - compiled
     """One UKF prediction (module docstring).  Outputs: propagated points ``X1`` (N, n), mean ``x1``,
-    symmetrised ``P1``, cross-covariance ``C``, ``L1`` (Cholesky of P1), ``sq`` (the noise root used).
+    symmetrised ``P1``, cross-covariance ``C`` (only with ``want_c``: the smoother's input; else ``C``
+    is not written), ``L1`` (Cholesky of P1), ``sq`` (the noise root used).
     The stage geometry is row ``j_st`` of ``ms_all``, ``suns_all``, ``moons_all``
     (:meth:`hil.estimation.compiled_stages.StageArrays.get_block`).
 
@@ -207,12 +211,13 @@ def ukf_predict_kernel(x, chol, sq_in, use_rsw, rsw_var, gamma, wm0, wc0, w, lay
     propagate_points(chi_x, chi_w, lay, phi_ext, gam_ext, nsub, h, ms_all[j_st], suns_all[j_st],
                      moons_all[j_st], grav, hp, fp, ip, X1)
     # moments, eqs. (7)–(8); C = Σ W^(c) (χ^x − x)(χ₁ − x̄)ᵀ = (w γ) chol (D₊ − D₋)
-    weighted_mean(X1, wm0, w, x1)
+    weighted_mean_wide(X1, wm0, w, x1)
     D = np.empty((N, n))
     deviations(X1, x1, D)
     Pr = np.empty((n, n))
-    weighted_outer(D, wc0, w, Pr, True)
-    chol_cross_cov(chol, D, L, w * gamma, C)
+    weighted_outer_wide(D, wc0, w, Pr, True)
+    if want_c:
+        chol_cross_cov_wide(chol, D, L, w * gamma, C)
     return STATUS_OK if symmetrise_factor(Pr, P1, L1) else STATUS_NOT_PD
 
 

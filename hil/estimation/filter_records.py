@@ -133,7 +133,8 @@ class PredictRecord:
 
     ``x0, P0``: the filter's (posterior) state at ``t0_s``; ``x1, P1``: the prediction at ``t1_s``;
     ``C`` ``(n, n)``: cross-covariance ``Cov(x(t0), x(t1))`` — UKF: ``Σ W^(c) (χ^x − x0)(χ₁ − x1)ᵀ``
-    from the same sigma points; EKF: ``P0 Φᵀ``. ``repairs``: covariance repairs made on ``P1``.
+    from the same sigma points; EKF: ``P0 Φᵀ``; None where the compiled UKF does not record its history
+    (it is computed for the smoother only). ``repairs``: covariance repairs made on ``P1``.
     """
 
     t0_s: float
@@ -142,7 +143,7 @@ class PredictRecord:
     P0: FloatArray
     x1: FloatArray
     P1: FloatArray
-    C: FloatArray
+    C: FloatArray | None
     repairs: tuple[RepairRecord, ...] = ()
 
 

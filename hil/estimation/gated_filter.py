@@ -179,11 +179,12 @@ class GatedFilter(abc.ABC):
         return dt
 
     def _set_predicted(self, t1: float, x1: FloatArray, P1: FloatArray, chol: FloatArray,
-                       C: FloatArray, rep: RepairRecord | None) -> PredictRecord:
+                       C: FloatArray | None, rep: RepairRecord | None) -> PredictRecord:
         if self.consider is not None:  # constants: keep their means exact (the UT mean rounds at 1e-24)
             x1 = np.array(x1, dtype=float)
             x1[self.consider] = self._x[self.consider]
-        rec = PredictRecord(self._t, t1, self._x, self._P, readonly(x1), readonly(P1), readonly(C),
+        rec = PredictRecord(self._t, t1, self._x, self._P, readonly(x1), readonly(P1),
+                            None if C is None else readonly(C),
                             () if rep is None else (rep,))
         if self.record_history:
             self._steps.append(rec)

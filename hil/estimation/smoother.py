@@ -90,6 +90,9 @@ class UnscentedRTSSmoother:
             except np.linalg.LinAlgError:
                 _, Lc, _ = robust_cholesky(st.P1, stage="smoother")
                 cf = (Lc, True)
+            if st.C is None:
+                raise EstimationError(f"history: step {k} has no cross-covariance (it was not recorded: "
+                                      "record_history must be on while the filter runs)")
             Gt = cho_solve(cf, st.C.T, check_finite=False)  # Gᵀ = P⁻⁻¹ Cᵀ
             G = Gt.T
             t[k] = st.t0_s

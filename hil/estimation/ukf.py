@@ -237,7 +237,8 @@ class UnscentedKalmanFilter(GatedFilter):
         return self._conclude_predict(t1, X1, x1, P1, None, C, wts)
 
     def _conclude_predict(self, t1: float, X1: FloatArray, x1: FloatArray, P1: FloatArray,
-                          chol: FloatArray | None, C: FloatArray, wts: UnscentedWeights) -> PredictRecord:
+                          chol: FloatArray | None, C: FloatArray | None, wts: UnscentedWeights
+                          ) -> PredictRecord:
         """Set the prediction ``(x̄, P̄)`` at ``t1`` from the propagated points ``X1`` (2L + 1, n).
 
         ``chol``: P̄'s Cholesky factor, or None to have :func:`~hil.estimation.sigma_points.try_cholesky`
