@@ -86,6 +86,12 @@ def test_impossible_states() -> None:
     P_bad = P.copy()
     P_bad[1, 1] = math.inf
     assert not physically_possible(np.array([7e6, 0, 0, 0, 7.5e3, 0.0]), P_bad, r)
+    big = np.eye(40)  # a covariance of the default filter's size, read-only as the filter holds it
+    big[39, 38] = math.nan
+    big.setflags(write=False)
+    assert not physically_possible(np.array([7e6, 0, 0, 0, 7.5e3, 0.0]), big, r)
+    assert not physically_possible(np.array([7e6, 0, 0, 0, 7.5e3, -math.inf]), np.eye(40), r)
+    assert physically_possible(np.array([7e6, 0, 0, 0, 7.5e3, 0.0]), np.eye(40)[::2, ::2], r)  # any layout
 
 
 # ------------------------------------------------------------------------------- batch acquisition

@@ -14,6 +14,7 @@ from hil._jit import njit
 from hil.physics.constants import IGRF_REFERENCE_RADIUS_M
 
 __all__ = [
+    "all_finite_pair",
     "body_from_itrf_kernel",
     "chol_cross_cov",
     "chol_cross_cov_wide",
@@ -53,6 +54,19 @@ def cholesky_lower(A, Lo):  # pragma: no cover - compiled
             Lo[i, j] = t / d
         for i in range(j):
             Lo[i, j] = 0.0
+    return True
+
+
+@njit(cache=True)
+def all_finite_pair(a, b):  # pragma: no cover - compiled
+    """True when every entry of both arrays (any shapes) is finite.  Compiled code keeps the GIL, where
+    ``np.isfinite`` on a covariance lets it go and a service's other threads then hold up the caller."""
+    for v in a.flat:
+        if not math.isfinite(v):
+            return False
+    for v in b.flat:
+        if not math.isfinite(v):
+            return False
     return True
 
 

@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from hil.estimation.compiled_common import all_finite_pair
 from hil.physics.constants import WGS84_A_M
 
 __all__ = ["MODES", "NIS_CLIP", "LockMonitor", "physically_possible"]
@@ -59,7 +60,7 @@ R_MIN_M, R_MAX_M = WGS84_A_M, 10.0 * WGS84_A_M
 
 def physically_possible(x: FloatArray, P: FloatArray, r: slice) -> bool:
     """True when the state and its covariance are finite and R⊕ ≤ |r| ≤ 10 R⊕ (J2000 position, m)."""
-    if not (np.isfinite(x).all() and np.isfinite(P).all()):
+    if not all_finite_pair(np.asarray(x, dtype=np.float64), np.asarray(P, dtype=np.float64)):
         return False
     rr = x[r]
     d = math.sqrt(float(rr[0] * rr[0] + rr[1] * rr[1] + rr[2] * rr[2]))
