@@ -196,7 +196,7 @@ def weighted_outer_wide(D, wc0, w, out, mirror):  # pragma: no cover - compiled
 
     ``mirror``: evaluate the upper triangle and copy it to the lower one (a symmetric result);
     otherwise every entry is summed in its own order.  :func:`weighted_outer` for many columns k: eight
-    (then four) entries of a row are summed side by side, independent sums, each over p from 0 up as
+    entries of a row are summed side by side, independent sums, each over p from 0 up as
     there, so the same bits."""
     k = D.shape[1]
     N = D.shape[0]
@@ -231,23 +231,6 @@ def weighted_outer_wide(D, wc0, w, out, mirror):  # pragma: no cover - compiled
             out[a, b + 6] = s6
             out[a, b + 7] = s7
             b += 8
-        while b + 4 <= k:
-            da = wc0 * D[0, a]
-            s0 = da * D[0, b]
-            s1 = da * D[0, b + 1]
-            s2 = da * D[0, b + 2]
-            s3 = da * D[0, b + 3]
-            for p in range(1, N):
-                da = w * D[p, a]
-                s0 += da * D[p, b]
-                s1 += da * D[p, b + 1]
-                s2 += da * D[p, b + 2]
-                s3 += da * D[p, b + 3]
-            out[a, b] = s0
-            out[a, b + 1] = s1
-            out[a, b + 2] = s2
-            out[a, b + 3] = s3
-            b += 4
         while b < k:
             s0 = wc0 * D[0, a] * D[0, b]
             for p in range(1, N):
