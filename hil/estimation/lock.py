@@ -58,9 +58,20 @@ NIS_CLIP = 25.0
 R_MIN_M, R_MAX_M = WGS84_A_M, 10.0 * WGS84_A_M
 
 
+def _flat_readonly(a: Any) -> FloatArray:
+    """``a`` as a read-only contiguous (K,) float64 array (a view when it already is one): the one
+    argument type of :func:`~hil.estimation.compiled_common.all_finite_pair` here, so that a single
+    compiled specialisation serves every caller (the service warms it up before it says ready)."""
+    v = np.ascontiguousarray(a, dtype=np.float64).reshape(-1)
+    if v.flags.writeable:
+        v = v.view()
+        v.flags.writeable = False
+    return v
+
+
 def physically_possible(x: FloatArray, P: FloatArray, r: slice) -> bool:
     """True when the state and its covariance are finite and R⊕ ≤ |r| ≤ 10 R⊕ (J2000 position, m)."""
-    if not all_finite_pair(np.asarray(x, dtype=np.float64), np.asarray(P, dtype=np.float64)):
+    if not all_finite_pair(_flat_readonly(x), _flat_readonly(P)):
         return False
     rr = x[r]
     d = math.sqrt(float(rr[0] * rr[0] + rr[1] * rr[1] + rr[2] * rr[2]))

@@ -65,11 +65,13 @@ def warm_up(scenario: Any) -> float:
     Builds a throw-away filter of ``scenario`` (:func:`~hil.estimation.setup.build_filter`; the
     service's own filter stays untouched, so its results do not depend on the warm-up) and runs an
     update at its epoch (as the first sample does: no prediction before it), then two predict/update
-    steps, with a made-up measurement (|B| = 30,000 nT, identity attitude).  Returns the wall time [s]:
+    steps, with a made-up measurement (|B| = 30,000 nT, identity attitude), and the lock monitor's
+    check of the state after it.  Returns the wall time [s]:
     about 0.05 s with a warm numba cache.
     """
     import numpy as np
 
+    from hil.estimation.lock import physically_possible
     from hil.estimation.setup import build_filter
 
     t0 = time.perf_counter()
@@ -85,6 +87,7 @@ def warm_up(scenario: Any) -> float:
             f.update(np.full(m, 30_000.0 / math.sqrt(m)), k * dt, model=b.measurement.for_sample(q))
         except EstimationError:  # the made-up numbers may upset the filter: compiling was the point
             break
+    physically_possible(f.x, f.P, b.layout.r)  # the lock monitor's check after every update
     _warm_up_acquisition(b, np.full(m, 30_000.0 / math.sqrt(m)), q, dt)
     return time.perf_counter() - t0
 
