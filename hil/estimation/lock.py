@@ -43,7 +43,6 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from hil.estimation.compiled_common import all_finite_pair
 from hil.physics.constants import WGS84_A_M
 
 __all__ = ["MODES", "NIS_CLIP", "LockMonitor", "physically_possible"]
@@ -71,6 +70,10 @@ def _flat_readonly(a: Any) -> FloatArray:
 
 def physically_possible(x: FloatArray, P: FloatArray, r: slice) -> bool:
     """True when the state and its covariance are finite and R⊕ ≤ |r| ≤ 10 R⊕ (J2000 position, m)."""
+    # imported here: the record schemas import MODES from this module, and a zenoh subscriber that
+    # decodes them should not import numba for it
+    from hil.estimation.compiled_common import all_finite_pair
+
     if not all_finite_pair(_flat_readonly(x), _flat_readonly(P)):
         return False
     rr = x[r]

@@ -500,6 +500,10 @@ class ZenohWatcher:
                  on_health: RecordCallback | None = None, on_alive: NameCallback | None = None,
                  on_gone: NameCallback | None = None) -> None:
         self.spacecraft = check_spacecraft(spacecraft, allow_wildcard=True)
+        # the decoder's modules now, not in the first callback: zenoh runs the callbacks on one thread,
+        # and the first records would wait behind the import
+        from hil.io.schemas import decode_json  # noqa: F401
+
         self.session = open_session(config if config is not None else zenoh_config(role="watch"))
         self.n_bad_payloads = 0
         self.alive: set[str] = set()
