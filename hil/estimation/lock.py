@@ -35,6 +35,7 @@ noise already doubles it).
 
 from __future__ import annotations
 
+import functools
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -57,6 +58,16 @@ NIS_CLIP = 25.0
 R_MIN_M, R_MAX_M = WGS84_A_M, 10.0 * WGS84_A_M
 
 
+@functools.cache
+def _all_finite_pair() -> Any:
+    """:func:`~hil.estimation.compiled_common.all_finite_pair`, imported at the first check rather than
+    with this module: the record schemas import :data:`MODES` from here, and a zenoh subscriber that
+    decodes them should not import numba for it."""
+    from hil.estimation.compiled_common import all_finite_pair
+
+    return all_finite_pair
+
+
 def _flat_readonly(a: Any) -> FloatArray:
     """``a`` as a read-only contiguous (K,) float64 array (a view when it already is one): the one
     argument type of :func:`~hil.estimation.compiled_common.all_finite_pair` here, so that a single
@@ -70,11 +81,7 @@ def _flat_readonly(a: Any) -> FloatArray:
 
 def physically_possible(x: FloatArray, P: FloatArray, r: slice) -> bool:
     """True when the state and its covariance are finite and R⊕ ≤ |r| ≤ 10 R⊕ (J2000 position, m)."""
-    # imported here: the record schemas import MODES from this module, and a zenoh subscriber that
-    # decodes them should not import numba for it
-    from hil.estimation.compiled_common import all_finite_pair
-
-    if not all_finite_pair(_flat_readonly(x), _flat_readonly(P)):
+    if not _all_finite_pair()(_flat_readonly(x), _flat_readonly(P)):
         return False
     rr = x[r]
     d = math.sqrt(float(rr[0] * rr[0] + rr[1] * rr[1] + rr[2] * rr[2]))

@@ -54,7 +54,9 @@ RUN_TIMEOUT_S = 300.0
 #: this test checks is the path, not the guest's speed, so its service overrides the publishers'
 #: congestion control to BLOCK (zenoh's ``qos/publication`` overwrite): the service's publisher
 #: thread then waits for a slot, and the filter, which hands the records over to that thread,
-#: does not.
+#: does not.  The second state was lost once with BLOCK too; the subscriber (a ZenohWatcher) then
+#: still imported its decoder in zenoh's callback thread on the first record, which takes seconds
+#: on this CPU, and now imports it before it subscribes.  Which of the two lost it is not known.
 ZENOH_CONFIG = ('{qos: {publication: [{key_exprs: ["hil/**"], config: {congestion_control: "block"}}]}}\n')
 SUBSCRIBER = r"""
 import json, signal, sys, threading
